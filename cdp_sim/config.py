@@ -1,0 +1,127 @@
+"""Simulator settings: one frozen dataclass per concern, all SI units unless a name says otherwise.
+
+``SimConfig`` gathers them; ``load_sim_config`` reads a TOML file whose tables mirror the fields
+(``[physics]``, ``[controller]``, …), so a run's settings can be saved beside its outputs.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from cdp_sim.tomlconfig import dataclass_from_dict, read_toml
+
+
+@dataclass(frozen=True)
+class PhysicsConfig:
+    # Contacts penetrate about (impact speed x solref time constant), and the time constant must stay
+    # >= 2 * dt_s for MuJoCo to honour it: 0.5 ms / 1 ms keeps a 10 mm/s touch-down and wall contacts
+    # under 0.2 x a 40 µm clearance (measured: <= 6 µm on all six connectors).
+    dt_s: float = 0.0005
+    solref_timeconst_s: float = 0.001
+    solref_dampratio: float = 1.0
+    # A narrow impedance transition (width in metres) makes contacts stiff within tens of µm of
+    # penetration; MuJoCo's default (1 mm) would let the plug sink through a 50 µm clearance.
+    solimp: tuple[float, float, float] = (0.95, 0.99, 0.0005)
+    impratio: float = 10.0
+    friction: float = 0.3  # plug–socket sliding friction (nylon on nylon)
+
+    def __post_init__(self) -> None:
+        if self.dt_s <= 0 or self.solref_timeconst_s < 2 * self.dt_s:
+            raise ValueError("physics: need dt_s > 0 and solref_timeconst_s >= 2 * dt_s")
+
+
+@dataclass(frozen=True)
+class ControllerConfig:
+    """Axis-dependent impedance around a virtual end-effector target (the paper's hybrid controller)."""
+
+    stiffness_xy_n_per_m: float = 20000.0  # stiff: position control for lateral alignment
+    stiffness_z_n_per_m: float = 300.0  # compliant: pressing the target 1 cm below gives 3 N
+    damping_ratio: float = 1.0
+    controller_rate_hz: float = 500.0  # target interpolation and wrench sampling
+    policy_rate_hz: float = 10.0  # rate of high-level (dx, dy, dz) increments
+    max_increment_m: float = 0.002  # per policy step and axis
+    max_target_lead_z_m: float = 0.03  # the target may not run further than this below the hand
+    carriage_mass_kg: float = 1.0
+
+    def __post_init__(self) -> None:
+        if self.controller_rate_hz < 500.0:
+            raise ValueError("controller: controller_rate_hz must be at least 500")
+        if self.policy_rate_hz <= 0 or self.controller_rate_hz % self.policy_rate_hz:
+            raise ValueError("controller: controller_rate_hz must be a multiple of policy_rate_hz")
+
+
+@dataclass(frozen=True)
+class CameraConfig:
+    width_px: int = 96
+    height_px: int = 96
+    fovy_deg: float = 50.0
+    # (x, y, width, height) in pixels of the rendered image; None keeps the whole image.
+    crop_px: tuple[int, int, int, int] | None = None
+
+
+@dataclass(frozen=True)
+class TactileConfig:
+    width_px: int = 48
+    height_px: int = 48
+    pad_size_m: float = 0.016  # square sensing area of each gel pad
+    gel_thickness_m: float = 0.002
+    squeeze_m: float = 0.0003  # how far the grasped housing presses into each gel
+    light_elevation_deg: float = 35.0
+
+
+@dataclass(frozen=True)
+class NoiseConfig:
+    ft_cutoff_hz: float = 100.0  # the F/T's internal low-pass
+    force_std_n: float = 0.05
+    torque_std_nm: float = 0.002
+    force_bias_n: float = 0.5  # each axis' bias is drawn in ±this, then tared at episode start
+    torque_bias_nm: float = 0.02
+    camera_std: float = 2.0  # per-pixel, in 0–255 intensity units
+    tactile_std: float = 1.5
+    pose_std_m: float = 0.00001
+
+
+@dataclass(frozen=True)
+class RandomizationConfig:
+    socket_offset_xy_m: float = 0.003  # socket centre in ±this around nominal, per axis
+    grasp_offset_across_m: float = 0.0015  # plug along the pad surface (x)
+    grasp_offset_along_m: float = 0.002  # plug along the finger (z: how far it sticks out)
+    grasp_tilt_deg: float = 1.0  # in-hand rotation about the pad normal
+    light_jitter: float = 0.15  # relative change of light intensity
+    colour_jitter: float = 0.04  # absolute change of housing and table RGB
+
+
+@dataclass(frozen=True)
+class TaskConfig:
+    t_max_s: float = 12.0
+    safety_xy_m: float = 0.006  # |x - x*| or |y - y*| beyond this ends the episode
+    force_limit_n: float = 25.0  # |Fz| beyond this is damage
+    success_depth_margin_m: float = 0.0008  # mated when within this of full mating depth
+    start_height_m: float = 0.006  # plug tip above the socket mouth at reset
+    settle_s: float = 0.1  # at reset: physics settles, then the F/T is tared
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    physics: PhysicsConfig = field(default_factory=PhysicsConfig)
+    controller: ControllerConfig = field(default_factory=ControllerConfig)
+    camera: CameraConfig = field(default_factory=CameraConfig)
+    tactile: TactileConfig = field(default_factory=TactileConfig)
+    noise: NoiseConfig = field(default_factory=NoiseConfig)
+    randomization: RandomizationConfig = field(default_factory=RandomizationConfig)
+    task: TaskConfig = field(default_factory=TaskConfig)
+
+    @property
+    def substeps_per_tick(self) -> int:
+        """Physics steps per controller tick."""
+        return round(1.0 / (self.controller.controller_rate_hz * self.physics.dt_s))
+
+    @property
+    def ticks_per_action(self) -> int:
+        """Controller ticks per policy step."""
+        return round(self.controller.controller_rate_hz / self.controller.policy_rate_hz)
+
+
+def load_sim_config(path: str | Path) -> SimConfig:
+    return dataclass_from_dict(SimConfig, read_toml(path), str(path))

@@ -1,0 +1,81 @@
+"""The paper's scripted demonstrator: approach → alignment → insertion, switched by force thresholds.
+
+It sees the same observation a policy does, plus the privileged aligned pose (x*, y*) and mated
+height from ``info["privileged"]`` — the "known errors" the paper's data collection relies on — and
+emits the same (dx, dy, dz) increments a policy would, with the phase it is in.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from cdp_sim.config import ControllerConfig
+
+PHASES = ("approach", "alignment", "insertion")
+
+
+@dataclass(frozen=True)
+class DemonstratorConfig:
+    contact_force_n: float = 0.8  # z_th^1: Fz above this ends the approach
+    release_force_n: float = 0.4  # z_th^2: Fz below this (after contact) ends the alignment
+    press_force_n: float = 1.0  # Fz held by the force-controlled z axis during alignment
+    insertion_force_n: float = 3.0  # the most the z axis may press while advancing
+    align_gain: float = 0.5  # k_P, per policy step: A = -k_P (x_r - x*) + k_F F_xy
+    insertion_align_gain: float = 0.5  # k_P once past the alignment phase
+    # k_F: yield to lateral contact force, in m per N per step. The stiff lateral servo cannot let a
+    # plug that tilted in hand re-centre itself; this force-guided term does.
+    force_guidance_m_per_n: float = 0.0002
+    force_guidance_max_m: float = 0.001  # per step
+    approach_speed_m_s: float = 0.01
+    insertion_speed_m_s: float = 0.01
+    mated_margin_m: float = 0.0005  # z_th: insertion is done when z_r < mated height + this
+
+
+@dataclass
+class DemonstratorStep:
+    action: np.ndarray
+    phase: str
+
+
+class ScriptedDemonstrator:
+    name = "scripted"
+
+    def __init__(self, controller: ControllerConfig, cfg: DemonstratorConfig | None = None):
+        self.cfg = cfg or DemonstratorConfig()
+        self.stiffness_z = controller.stiffness_z_n_per_m
+        self.dt_s = 1.0 / controller.policy_rate_hz
+        self.phase = PHASES[0]
+        self._aligned_xy = np.zeros(2)
+        self._mated_z = 0.0
+
+    def reset(self, obs: dict, info: dict) -> None:
+        self.phase = "approach"
+        self._aligned_xy = np.asarray(info["privileged"]["aligned_tcp_xy_m"], dtype=float)
+        self._mated_z = float(info["privileged"]["mated_tcp_z_m"])
+
+    def act(self, obs: dict, info: dict) -> DemonstratorStep:
+        c = self.cfg
+        fz = float(obs["wrench"][2])
+        tcp = obs["tcp_pos"].astype(float)
+        target = obs["target_pos"].astype(float)
+        if self.phase == "approach" and fz > c.contact_force_n:
+            self.phase = "alignment"
+        elif self.phase == "alignment" and fz < c.release_force_n:
+            self.phase = "insertion"
+        action = np.zeros(3)
+        if self.phase == "approach":
+            action[2] = -c.approach_speed_m_s * self.dt_s
+            return DemonstratorStep(action, self.phase)
+        lateral_force = obs["wrench"][:2].astype(float)
+        gain = c.align_gain if self.phase == "alignment" else c.insertion_align_gain
+        guidance = np.clip(c.force_guidance_m_per_n * lateral_force, -c.force_guidance_max_m, c.force_guidance_max_m)
+        action[:2] = -gain * (tcp[:2] - self._aligned_xy) + guidance
+        if self.phase == "alignment":
+            # Force control on z: put the compliant axis' target where its spring presses press_force_n.
+            action[2] = (tcp[2] - c.press_force_n / self.stiffness_z) - target[2]
+        elif tcp[2] > self._mated_z + c.mated_margin_m:
+            advanced = target[2] - c.insertion_speed_m_s * self.dt_s
+            action[2] = max(advanced, tcp[2] - c.insertion_force_n / self.stiffness_z) - target[2]
+        return DemonstratorStep(action, self.phase)

@@ -1,0 +1,73 @@
+"""Running one episode: an env, a controller (scripted demonstrator or policy) and optional observers.
+
+Anything with ``reset(obs, info)`` and ``act(obs, info) -> step`` (``step.action``, ``step.phase``)
+drives the env; a recorder gets every transition through ``on_step``.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+
+from cdp_sim.env import InsertionEnv
+
+
+class EpisodeController(Protocol):
+    name: str
+
+    def reset(self, obs: dict, info: dict) -> None: ...
+
+    def act(self, obs: dict, info: dict): ...
+
+
+@dataclass
+class EpisodeResult:
+    connector: str
+    seed: int
+    success: bool
+    termination_reason: str
+    duration_s: float
+    steps: int
+    wall_s: float
+    phases: list[str] = field(default_factory=list)
+    max_penetration_m: float = 0.0
+    max_wall_penetration_m: float = 0.0
+    peak_fz_n: float = 0.0
+
+
+StepObserver = Callable[[dict, dict, np.ndarray, str, dict], None]
+
+
+def run_episode(env: InsertionEnv, controller: EpisodeController, seed: int,
+                on_reset: Callable[[dict, dict], None] | None = None,
+                on_step: StepObserver | None = None) -> EpisodeResult:
+    """Roll out one episode. ``on_step(obs, info, action, phase, next_info)`` sees each transition."""
+    start = time.perf_counter()
+    obs, info = env.reset(seed=seed)
+    controller.reset(obs, info)
+    if on_reset:
+        on_reset(obs, info)
+    phases, steps, peak = [], 0, 0.0
+    next_info = info
+    while True:
+        decision = controller.act(obs, info)
+        action = np.asarray(decision.action, dtype=np.float32)
+        next_obs, _, terminated, truncated, next_info = env.step(action)
+        if on_step:
+            on_step(obs, info, action, decision.phase, next_info)
+        phases.append(decision.phase)
+        peak = max(peak, float(np.abs(next_info["wrench_samples"][:, 2]).max()))
+        steps += 1
+        obs, info = next_obs, next_info
+        if terminated or truncated:
+            break
+    return EpisodeResult(
+        connector=env.spec_connector.name, seed=seed, success=bool(next_info["success"]),
+        termination_reason=str(next_info["termination_reason"]), duration_s=float(next_info["time_s"]),
+        steps=steps, wall_s=time.perf_counter() - start, phases=phases,
+        max_penetration_m=float(next_info["privileged"]["max_penetration_m"]),
+        max_wall_penetration_m=float(next_info["privileged"]["max_wall_penetration_m"]), peak_fz_n=peak)

@@ -1,0 +1,305 @@
+"""Connector spec → MJCF scene: table, socket, and the plug held in a parallel gripper.
+
+Frames: z = 0 is the socket mouth, z up. The tool centre point (TCP) is the origin of the
+``gripper`` body, midway between the two tactile pads; a three-slide carriage (the robot) moves it.
+The ``ft`` site sits where the gripper meets the carriage (the robot flange). The plug hangs in the
+gripper on a stiff hinge about the pad normal (y): the one rotation a parallel grasp does not pin,
+so the plug can tilt in hand under contact — visible to the tactile pads and the wrist F/T.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from cdp_sim.config import SimConfig
+from cdp_sim.connectors import ConnectorSpec
+
+MM = 1e-3
+
+# Geom groups: 0 socket/table, 1 plug (the only geoms the tactile rays hit), 2 gripper, 3 gel pads.
+PLUG_GROUP = 1
+# Contact bitmasks: only plug ↔ socket pairs collide.
+SOCKET_BITS = 'contype="1" conaffinity="2"'
+PLUG_BITS = 'contype="2" conaffinity="1"'
+VISUAL_BITS = 'contype="0" conaffinity="0"'
+
+FLOOR_GAP_M = 0.5 * MM  # socket floor sits this far below full mating depth
+PLUG_MASS_KG = 0.005
+GRIPPER_MASS_KG = 0.3
+TILT_STIFFNESS_NM_PER_RAD = 2.0  # in-hand rotational compliance of the grasp
+TILT_DAMPING_NMS_PER_RAD = 0.02
+# Raises the tilt joint's effective inertia so a 2 Nm/rad spring on a 5 g plug stays stable at dt = 1 ms.
+TILT_ARMATURE_KG_M2 = 5e-5
+
+
+@dataclass(frozen=True)
+class SceneLayout:
+    """Where things are, in metres, for the env and sensors (all derived from the spec)."""
+
+    pad_size_m: float
+    pad_offset_y_m: float  # |y| of each gel's contact surface in the gripper frame
+    tip_in_gripper_m: tuple[float, float, float]  # plug tip (bottom centre) at zero grasp offset
+    start_tcp_z_m: float  # TCP height at reset, nominal grasp
+    mating_depth_m: float
+
+
+def scene_layout(spec: ConnectorSpec, cfg: SimConfig) -> SceneLayout:
+    pad = cfg.tactile.pad_size_m
+    # The pad's lower edge sits 2.5 mm above the mated depth, so fingers clear the socket when mated
+    # even with the plug 2 mm deeper in the grasp.
+    tip_z = -(spec.mating_depth_mm * MM + 2.5 * MM + pad / 2)
+    return SceneLayout(
+        pad_size_m=pad,
+        pad_offset_y_m=spec.housing_depth_mm * MM / 2 - cfg.tactile.squeeze_m,
+        tip_in_gripper_m=(0.0, 0.0, tip_z),
+        start_tcp_z_m=cfg.task.start_height_m - tip_z,
+        mating_depth_m=spec.mating_depth_mm * MM,
+    )
+
+
+def _f(*values: float) -> str:
+    return " ".join(f"{v:.6g}" for v in values)
+
+
+def _box(name: str, centre, half, rgba, bits: str, group: int, cls: str = "") -> str:
+    cls_attr = f' class="{cls}"' if cls else ""
+    return (f'<geom name="{name}" type="box" pos="{_f(*centre)}" size="{_f(*half)}" '
+            f'rgba="{_f(*rgba)}" {bits} group="{group}"{cls_attr}/>')
+
+
+def _wall_intervals(lo: float, hi: float, gaps: list[tuple[float, float]]) -> list[tuple[float, float]]:
+    """[lo, hi] minus the gap intervals."""
+    pieces, start = [], lo
+    for g0, g1 in sorted(gaps):
+        if g0 > start:
+            pieces.append((start, g0))
+        start = max(start, g1)
+    if hi > start:
+        pieces.append((start, hi))
+    return pieces
+
+
+class _SocketBuilder:
+    """Walls with key slots and a 45° entry chamfer, a floor, a base and (visual) pins."""
+
+    def __init__(self, spec: ConnectorSpec):
+        self.spec = spec
+        self.meshes: list[str] = []
+        self.geoms: list[str] = []
+        self.c = spec.clearance_mm * MM
+        self.ch = spec.chamfer_mm * MM
+        self.depth = spec.mating_depth_mm * MM + FLOOR_GAP_M
+        self.t = max(2.0 * MM, max(k.depth_mm for k in spec.keys) * MM + self.c + 1.0 * MM)
+        self.half_x = spec.housing_width_mm * MM / 2 + self.c  # cavity half extents
+        self.half_y = spec.housing_depth_mm * MM / 2 + self.c
+
+    def build(self) -> tuple[list[str], list[str]]:
+        for side in ("+x", "-x", "+y", "-y"):
+            self._side(side)
+        s = self.spec
+        outer_x, outer_y = self.half_x + self.t, self.half_y + self.t
+        self.geoms.append(_box("socket_floor", (0, 0, -self.depth - 1.5 * MM), (outer_x, outer_y, 1.5 * MM),
+                               s.socket_rgba, SOCKET_BITS, 0, "socket"))
+        self.geoms.append(_box("socket_base", (0, 0, -self.depth - 5 * MM), (outer_x + 2 * MM, outer_y + 2 * MM, 2 * MM),
+                               s.socket_rgba, VISUAL_BITS, 0))
+        pin_len = 0.6 * s.mating_depth_mm * MM
+        for r in range(s.pin_rows):
+            for col in range(s.pin_cols):
+                px = (col - (s.pin_cols - 1) / 2) * s.pin_pitch_mm * MM
+                py = (r - (s.pin_rows - 1) / 2) * s.pin_pitch_mm * MM
+                self.geoms.append(
+                    f'<geom name="pin_{r}_{col}" type="cylinder" pos="{_f(px, py, -self.depth + pin_len / 2)}" '
+                    f'size="{_f(s.pin_diameter_mm * MM / 4, pin_len / 2)}" rgba="{_f(*s.pin_rgba)}" '
+                    f'{VISUAL_BITS} group="0"/>')
+        return self.meshes, self.geoms
+
+    def _side(self, side: str) -> None:
+        """One wall. In the wall's own frame u runs along it, n points out of the cavity."""
+        s, c, t, ch = self.spec, self.c, self.t, self.ch
+        along_x = side[1] == "y"
+        sign = 1.0 if side[0] == "+" else -1.0
+        inner = self.half_y if along_x else self.half_x
+        # ±x walls run the full outer length and own the corners; ±y walls fit between them.
+        half_len = self.half_x if along_x else self.half_y + t
+        gaps = []
+        for k in s.keys:
+            if k.side != side:
+                continue
+            g0, g1 = k.offset_mm * MM - k.width_mm * MM / 2 - c, k.offset_mm * MM + k.width_mm * MM / 2 + c
+            gaps.append((g0, g1))
+            back_n0 = inner + k.depth_mm * MM + c
+            self._wall_piece(f"slot_{side}_{len(gaps)}", along_x, sign, (g0, g1), back_n0, inner + t, 0.0, False)
+        for i, (u0, u1) in enumerate(_wall_intervals(-half_len, half_len, gaps)):
+            self._wall_piece(f"wall_{side}_{i}", along_x, sign, (u0, u1), inner, inner + t, ch, True)
+
+    def _wall_piece(self, name, along_x, sign, u_range, n0, n1, chamfer, inner_face_chamfered) -> None:
+        """A wall block spanning u in u_range and n in [n0, n1], from the floor to the mouth, whose
+        inner top edge is bevelled by ``chamfer`` (as a convex prism on top of a box)."""
+        u0, u1 = u_range
+        depth, s = self.depth, self.spec
+
+        def world(u, n, z):
+            return (u, sign * n, z) if along_x else (sign * n, u, z)
+
+        box_top = -chamfer if inner_face_chamfered else 0.0
+        cu, cn, cz = (u0 + u1) / 2, (n0 + n1) / 2, (box_top - depth) / 2
+        hu, hn, hz = (u1 - u0) / 2, (n1 - n0) / 2, (box_top + depth) / 2
+        centre = world(cu, cn, cz)
+        half = (hu, hn, hz) if along_x else (hn, hu, hz)
+        self.geoms.append(_box(name, centre, half, s.socket_rgba, SOCKET_BITS, 0, "socket"))
+        if not (inner_face_chamfered and chamfer > 0):
+            return
+        # Trapezoid cross-section (n, z): inner edge bevelled from (n0, -ch) up to (n0 + ch, 0).
+        section = [(n0, -chamfer), (n1, -chamfer), (n1, 0.0), (n0 + chamfer, 0.0)]
+        verts = [world(u, n, z) for u in (u0, u1) for n, z in section]
+        self.meshes.append(f'<mesh name="{name}_bevel" vertex="{_f(*np.ravel(verts))}"/>')
+        self.geoms.append(f'<geom name="{name}_bevel" type="mesh" mesh="{name}_bevel" rgba="{_f(*s.socket_rgba)}" '
+                          f'{SOCKET_BITS} group="0" class="socket"/>')
+
+
+def _plug_geoms(spec: ConnectorSpec) -> list[str]:
+    """Plug geoms in the plug frame (origin at the tip's bottom centre)."""
+    W, D, H = spec.housing_width_mm * MM, spec.housing_depth_mm * MM, spec.housing_height_mm * MM
+    md, rgba = spec.mating_depth_mm * MM, spec.housing_rgba
+    geoms = [_box("plug_housing", (0, 0, H / 2), (W / 2, D / 2, H / 2), rgba, PLUG_BITS, PLUG_GROUP, "plug")]
+    # Keys start above the chamfer so the housing is guided into the cavity before a key meets its slot.
+    key_z0 = spec.chamfer_mm * MM + 0.5 * MM
+    for i, k in enumerate(spec.keys):
+        kw, kd, off = k.width_mm * MM, k.depth_mm * MM, k.offset_mm * MM
+        hz, cz = (md - key_z0) / 2, (md + key_z0) / 2
+        sign = 1.0 if k.side[0] == "+" else -1.0
+        if k.side[1] == "x":
+            centre, half = (sign * (W / 2 + kd / 2), off, cz), (kd / 2, kw / 2, hz)
+        else:
+            centre, half = (off, sign * (D / 2 + kd / 2), cz), (kw / 2, kd / 2, hz)
+        geoms.append(_box(f"plug_key_{i}", centre, half, rgba, PLUG_BITS, PLUG_GROUP, "plug"))
+    # Grip ribs: 0.8 mm wide, 0.25 mm proud, on both pad faces above the mating length.
+    rib_z0 = md + 1.5 * MM
+    for i, x in enumerate(spec.grip_ribs_mm):
+        for side, sign in (("l", 1.0), ("r", -1.0)):
+            geoms.append(_box(f"plug_rib_{side}{i}", (x * MM, sign * (D / 2 + 0.125 * MM), (rib_z0 + H) / 2),
+                              (0.4 * MM, 0.125 * MM, (H - rib_z0) / 2), rgba, VISUAL_BITS, PLUG_GROUP))
+    return geoms
+
+
+def _look_at_xyaxes(pos: np.ndarray, target: np.ndarray) -> tuple[float, ...]:
+    forward = (target - pos) / np.linalg.norm(target - pos)
+    right = np.cross(forward, [0.0, 0.0, 1.0])
+    right /= np.linalg.norm(right)
+    up = np.cross(right, forward)
+    return (*right, *up)
+
+
+def _gripper_xml(spec: ConnectorSpec, cfg: SimConfig, layout: SceneLayout) -> str:
+    W, D, H = spec.housing_width_mm * MM, spec.housing_depth_mm * MM, spec.housing_height_mm * MM
+    pad, gel = layout.pad_size_m, cfg.tactile.gel_thickness_m
+    tip = np.array(layout.tip_in_gripper_m)
+    finger_t = 3 * MM
+    y_gel = layout.pad_offset_y_m
+    palm_z = tip[2] + H + 4 * MM
+    finger_top = palm_z
+    finger_bottom = -pad / 2
+    grey, black = (0.35, 0.36, 0.38, 1.0), (0.12, 0.12, 0.13, 1.0)
+    parts = [_box("palm", (0, 0, palm_z + 5 * MM), (max(W / 2 + 6 * MM, 15 * MM), D / 2 + gel + finger_t + 2 * MM, 5 * MM),
+                  grey, VISUAL_BITS, 2)]
+    for name, sign in (("left", 1.0), ("right", -1.0)):
+        y_finger = sign * (y_gel + gel + finger_t / 2)
+        parts.append(_box(f"finger_{name}", (0, y_finger, (finger_top + finger_bottom) / 2),
+                          (pad / 2 + 1 * MM, finger_t / 2, (finger_top - finger_bottom) / 2), grey, VISUAL_BITS, 2))
+        parts.append(_box(f"gel_{name}", (0, sign * (y_gel + gel / 2), 0), (pad / 2, gel / 2, pad / 2),
+                          (0.55, 0.55, 0.58, 0.9), VISUAL_BITS, 3))
+        # Site frame of each pad: origin at the gel surface centre, +y pointing into the gel.
+        quat = "1 0 0 0" if sign > 0 else "0 0 0 1"
+        parts.append(f'<site name="pad_{name}" pos="{_f(0, sign * y_gel, 0)}" quat="{quat}" size="0.001" group="3"/>')
+    cam_pos = np.array([-(W / 2 + 16 * MM), -10 * MM, tip[2] + 26 * MM])
+    cam_target = np.array([0.0, 0.0, tip[2] - 4 * MM])
+    parts.append(f'<camera name="wrist" pos="{_f(*cam_pos)}" xyaxes="{_f(*_look_at_xyaxes(cam_pos, cam_target))}" '
+                 f'fovy="{cfg.camera.fovy_deg:.6g}"/>')
+    parts.append(_box("camera_body", cam_pos + np.array([-4 * MM, -2 * MM, 4 * MM]), (4 * MM, 6 * MM, 3 * MM), black,
+                      VISUAL_BITS, 2))
+    plug = "\n          ".join(_plug_geoms(spec))
+    return f"""
+      <body name="gripper" pos="0 0 0" gravcomp="1">
+        <inertial pos="0 0 {palm_z:.6g}" mass="{GRIPPER_MASS_KG}" diaginertia="2e-4 2e-4 2e-4"/>
+        <site name="ft" pos="0 0 {palm_z + 10 * MM:.6g}" size="0.002" group="2"/>
+        {chr(10).join('        ' + p for p in parts)}
+        <body name="plug" pos="{_f(*tip)}" gravcomp="1">
+          <joint name="plug_tilt" type="hinge" axis="0 1 0" pos="0 0 {-tip[2]:.6g}"
+                 stiffness="{TILT_STIFFNESS_NM_PER_RAD}" damping="{TILT_DAMPING_NMS_PER_RAD}"
+                 armature="{TILT_ARMATURE_KG_M2}"/>
+          <inertial pos="0 0 {H / 2:.6g}" mass="{PLUG_MASS_KG}" diaginertia="2e-7 2e-7 2e-7"/>
+          {plug}
+        </body>
+      </body>"""
+
+
+def build_scene_xml(spec: ConnectorSpec, cfg: SimConfig) -> str:
+    """The MJCF text of the insertion scene for ``spec``."""
+    p, ctl = cfg.physics, cfg.controller
+    layout = scene_layout(spec, cfg)
+    meshes, socket_geoms = _SocketBuilder(spec).build()
+    mass = ctl.carriage_mass_kg + GRIPPER_MASS_KG + PLUG_MASS_KG
+
+    def servo(joint: str, kp: float) -> str:
+        kv = 2.0 * ctl.damping_ratio * np.sqrt(kp * mass)
+        return (f'<general name="servo_{joint}" joint="{joint}" gainprm="{kp:.6g}" '
+                f'biastype="affine" biasprm="0 {-kp:.6g} {-kv:.6g}" ctrlrange="-0.1 0.1"/>')
+
+    mesh_xml = "\n    ".join(meshes)
+    socket_xml = "\n      ".join(socket_geoms)
+    return f"""<mujoco model="cdp_{spec.name}">
+  <compiler angle="radian" autolimits="true"/>
+  <option timestep="{p.dt_s:.6g}" integrator="implicitfast" cone="elliptic" impratio="{p.impratio:.6g}"
+          solver="Newton" iterations="50" tolerance="1e-10"/>
+  <statistic extent="0.1" center="0 0 0"/>
+  <visual>
+    <quality shadowsize="0" offsamples="0"/>
+    <map znear="0.005" zfar="20"/>
+    <global offwidth="{max(cfg.camera.width_px, 64)}" offheight="{max(cfg.camera.height_px, 64)}"/>
+    <headlight ambient="0.25 0.25 0.25" diffuse="0.5 0.5 0.5"/>
+  </visual>
+  <default>
+    <default class="socket">
+      <geom solref="{p.solref_timeconst_s:.6g} {p.solref_dampratio:.6g}" solimp="{_f(*p.solimp)}"
+            friction="{p.friction:.6g} 0.005 0.0001" condim="4"/>
+    </default>
+    <default class="plug">
+      <geom solref="{p.solref_timeconst_s:.6g} {p.solref_dampratio:.6g}" solimp="{_f(*p.solimp)}"
+            friction="{p.friction:.6g} 0.005 0.0001" condim="4"/>
+    </default>
+  </default>
+  <asset>
+    <texture name="bench" type="2d" builtin="checker" width="256" height="256" rgb1="0.30 0.32 0.35"
+             rgb2="0.26 0.28 0.31"/>
+    <material name="bench" texture="bench" texrepeat="8 8"/>
+    {mesh_xml}
+  </asset>
+  <worldbody>
+    <light name="key" pos="0.05 -0.1 0.3" dir="-0.15 0.3 -1" diffuse="0.6 0.6 0.6" castshadow="false"/>
+    <light name="fill" pos="-0.1 0.1 0.25" dir="0.3 -0.3 -1" diffuse="0.3 0.3 0.32" castshadow="false"/>
+    <geom name="bench" type="box" pos="0 0 {-layout.mating_depth_m - FLOOR_GAP_M - 7.5 * MM:.6g}" size="0.15 0.15 0.0005"
+          material="bench" {SOCKET_BITS} group="0" class="socket"/>
+    <body name="socket" pos="0 0 0">
+      {socket_xml}
+    </body>
+    <body name="carriage" pos="0 0 {layout.start_tcp_z_m:.6g}" gravcomp="1">
+      <joint name="x" type="slide" axis="1 0 0"/>
+      <joint name="y" type="slide" axis="0 1 0"/>
+      <joint name="z" type="slide" axis="0 0 1"/>
+      <inertial pos="0 0 0.03" mass="{ctl.carriage_mass_kg:.6g}" diaginertia="1e-3 1e-3 1e-3"/>
+{_gripper_xml(spec, cfg, layout)}
+    </body>
+  </worldbody>
+  <actuator>
+    {servo("x", ctl.stiffness_xy_n_per_m)}
+    {servo("y", ctl.stiffness_xy_n_per_m)}
+    {servo("z", ctl.stiffness_z_n_per_m)}
+  </actuator>
+  <sensor>
+    <force name="ft_force" site="ft"/>
+    <torque name="ft_torque" site="ft"/>
+  </sensor>
+</mujoco>
+"""
