@@ -213,8 +213,10 @@ def _gripper_xml(spec: ConnectorSpec, cfg: SimConfig, layout: SceneLayout) -> st
         # Site frame of each pad: origin at the gel surface centre, +y pointing into the gel.
         quat = "1 0 0 0" if sign > 0 else "0 0 0 1"
         parts.append(f'<site name="pad_{name}" pos="{_f(0, sign * y_gel, 0)}" quat="{quat}" size="0.001" group="3"/>')
-    cam_pos = np.array([-(W / 2 + 16 * MM), -10 * MM, tip[2] + 26 * MM])
-    cam_target = np.array([0.0, 0.0, tip[2] - 4 * MM])
+    # Behind and above the plug, looking down past its tip: the socket mouth is in view until the
+    # plug itself covers it.
+    cam_pos = np.array([-(W / 2 + 16 * MM), -20 * MM, tip[2] + 16 * MM])
+    cam_target = np.array([1 * MM, 0.0, tip[2] - 3 * MM])
     parts.append(f'<camera name="wrist" pos="{_f(*cam_pos)}" xyaxes="{_f(*_look_at_xyaxes(cam_pos, cam_target))}" '
                  f'fovy="{cfg.camera.fovy_deg:.6g}"/>')
     parts.append(_box("camera_body", cam_pos + np.array([-4 * MM, -2 * MM, 4 * MM]), (4 * MM, 6 * MM, 3 * MM), black,
@@ -258,7 +260,7 @@ def build_scene_xml(spec: ConnectorSpec, cfg: SimConfig) -> str:
     <quality shadowsize="0" offsamples="0"/>
     <map znear="0.005" zfar="20"/>
     <global offwidth="{max(cfg.camera.width_px, 64)}" offheight="{max(cfg.camera.height_px, 64)}"/>
-    <headlight ambient="0.25 0.25 0.25" diffuse="0.5 0.5 0.5"/>
+    <headlight ambient="0.2 0.2 0.2" diffuse="0.35 0.35 0.35"/>
   </visual>
   <default>
     <default class="socket">
@@ -277,7 +279,7 @@ def build_scene_xml(spec: ConnectorSpec, cfg: SimConfig) -> str:
     {mesh_xml}
   </asset>
   <worldbody>
-    <light name="key" pos="0.05 -0.1 0.3" dir="-0.15 0.3 -1" diffuse="0.6 0.6 0.6" castshadow="false"/>
+    <light name="key" pos="0.05 -0.1 0.3" dir="-0.15 0.3 -1" diffuse="0.45 0.45 0.45" castshadow="false"/>
     <light name="fill" pos="-0.1 0.1 0.25" dir="0.3 -0.3 -1" diffuse="0.3 0.3 0.32" castshadow="false"/>
     <geom name="bench" type="box" pos="0 0 {-layout.mating_depth_m - FLOOR_GAP_M - 7.5 * MM:.6g}" size="0.15 0.15 0.0005"
           material="bench" {SOCKET_BITS} group="0" class="socket"/>

@@ -1,0 +1,1 @@
+"""cdp_data — episode recording, segmentation, training shards and reports."""

@@ -1,0 +1,1 @@
+"""cdp_train — the ContactDP multimodal diffusion policy and its training."""

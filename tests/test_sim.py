@@ -1,0 +1,165 @@
+import warnings
+
+import mujoco
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+from cdp_sim.connectors import load_connector
+from cdp_sim.demonstrator import PHASES, ScriptedDemonstrator
+from cdp_sim.env import InsertionEnv
+from cdp_sim.rollout import run_episode
+from tests.conftest import still_config
+
+SEEDS = (0, 1, 2)
+
+
+@pytest.fixture(scope="module")
+def demo_results(connector_names):
+    results = {}
+    for name in connector_names:
+        env = InsertionEnv(name)
+        results[name] = [run_episode(env, ScriptedDemonstrator(env.cfg.controller), s) for s in SEEDS]
+        env.close()
+    return results
+
+
+def test_scripted_demonstrator_inserts_every_connector(demo_results):
+    for name, results in demo_results.items():
+        assert all(r.success for r in results), (name, [r.termination_reason for r in results])
+        for r in results:
+            # Phases never go back; contact is always made (the plug may mate within the step in
+            # which the alignment ends, before an insertion step is taken).
+            order = [PHASES.index(p) for p in r.phases]
+            assert order == sorted(order) and order[0] == 0 and 1 in order, (name, r.seed, r.phases)
+
+
+def test_contact_penetration_stays_below_a_fifth_of_the_clearance(demo_results):
+    for name, results in demo_results.items():
+        bound = 0.2 * load_connector(name).clearance_mm * 1e-3
+        worst = max(r.max_penetration_m for r in results)
+        assert 0 < worst < bound, f"{name}: {worst * 1e6:.1f} µm >= {bound * 1e6:.1f} µm"
+
+
+def test_turned_plug_does_not_mate(connector_names):
+    """Polarization: the plug turned 180° about the insertion axis cannot go in."""
+    for name in connector_names:
+        env = InsertionEnv(name, still_config(t_max_s=2.5))
+        plug = env._ids["plug"]
+        env.model.body_quat[plug] = [0.0, 0.0, 0.0, 1.0]
+        result = run_episode(env, ScriptedDemonstrator(env.cfg.controller), 0)
+        assert not result.success, name
+        env.model.body_quat[plug] = [1.0, 0.0, 0.0, 0.0]
+        assert run_episode(env, ScriptedDemonstrator(env.cfg.controller), 0).success, name
+
+
+def _descent_wrenches(socket_offset_x_m: float) -> np.ndarray:
+    """All F/T samples while the hand moves straight down over a socket shifted in x."""
+    env = InsertionEnv("te_mini_umnl_6", still_config())
+    env.reset(seed=0)
+    env.model.body_pos[env._ids["socket"], 0] = socket_offset_x_m
+    mujoco.mj_forward(env.model, env.data)
+    samples = []
+    for _ in range(20):
+        *_, terminated, truncated, info = env.step(np.array([0.0, 0.0, -0.001]))
+        samples.append(info["wrench_samples"])
+        if terminated or truncated:
+            break
+    return np.concatenate(samples)
+
+
+def test_lateral_misalignment_shows_in_force_and_torque():
+    centred, offset = _descent_wrenches(0.0), _descent_wrenches(0.0004)
+    # Landing on the chamfer pushes the plug sideways, toward the socket centre, and twists the
+    # wrist; a centred plug slides straight in with no lateral signature.
+    assert offset[:, 2].max() > 1.0
+    assert np.abs(offset[:, 0]).max() > 0.5 and np.abs(offset[:, 4]).max() > 0.005
+    assert offset[np.abs(offset[:, 0]).argmax(), 0] > 0
+    assert np.abs(centred[:, 0]).max() < 0.15 and np.abs(centred[:, 4]).max() < 0.002
+
+
+def _tactile_at_grasp(across_m: float):
+    env = InsertionEnv("te_mini_umnl_6", still_config())
+    env.reset(seed=0)
+    plug = env._ids["plug"]
+    env.model.body_pos[plug, 0] = env._nominal_plug_pos[0] + across_m
+    mujoco.mj_forward(env.model, env.data)
+    obs = env._observe(np.zeros(6))
+    return obs["tactile_left"].astype(float), obs["tactile_left_depth"]
+
+
+def test_tactile_images_reveal_the_grasp_offset():
+    (img_a, depth_a), (img_b, depth_b) = _tactile_at_grasp(-0.001), _tactile_at_grasp(0.001)
+    assert depth_a.max() > 0.0002 and depth_b.max() > 0.0002
+    assert np.abs(img_a - img_b).mean() > 2.0
+    # The contact patch moves with the plug (left pad: site x is world x).
+    cols = np.arange(depth_a.shape[1])
+    centroid = [float((d.sum(axis=0) * cols).sum() / d.sum()) for d in (depth_a, depth_b)]
+    pixels_per_mm = depth_a.shape[1] / 16.0
+    assert centroid[1] - centroid[0] == pytest.approx(2.0 * pixels_per_mm, abs=1.5)
+
+
+def test_same_seed_gives_identical_observations():
+    def rollout(seed):
+        env = InsertionEnv("te_mini_umnl_4")
+        demo = ScriptedDemonstrator(env.cfg.controller)
+        obs, info = env.reset(seed=seed)
+        demo.reset(obs, info)
+        frames = [obs]
+        for _ in range(8):
+            obs, *_ = env.step(demo.act(obs, info).action)
+            frames.append(obs)
+        env.close()
+        return frames
+
+    a, b, c = rollout(7), rollout(7), rollout(8)
+    for fa, fb in zip(a, b, strict=True):
+        for key in fa:
+            np.testing.assert_array_equal(fa[key], fb[key], err_msg=key)
+    assert not np.array_equal(a[0]["wrist_rgb"], c[0]["wrist_rgb"])
+
+
+def test_env_passes_gymnasium_checker():
+    env = InsertionEnv("usb_a")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # the checker's advice to normalise the Box action space
+        check_env(env, skip_render_check=True)
+
+
+def test_wrist_camera_sees_the_socket_before_contact():
+    env = InsertionEnv("te_mini_umnl_6", still_config())
+    far, _ = env.reset(seed=0)
+    env.model.body_pos[env._ids["socket"], :2] = [0.02, 0.0]  # socket out of the picture
+    mujoco.mj_forward(env.model, env.data)
+    without_socket = env._observe(np.zeros(6))["wrist_rgb"].astype(float)
+    assert np.abs(far["wrist_rgb"].astype(float) - without_socket).mean() > 3.0
+
+
+def test_timeout_and_safety_terminations_are_reported():
+    env = InsertionEnv("te_mini_umnl_6", still_config(t_max_s=0.5))
+    env.reset(seed=0)
+    reason = None
+    for _ in range(10):
+        *_, terminated, truncated, info = env.step(np.zeros(3))
+        if terminated or truncated:
+            reason = info["termination_reason"]
+            break
+    assert truncated and reason == "timeout"
+    env.reset(seed=0)
+    for _ in range(10):
+        *_, terminated, truncated, info = env.step(np.array([0.002, 0.0, 0.0]))
+        if terminated:
+            break
+    assert info["termination_reason"] == "safety_xy" and not info["success"]
+
+
+def test_episode_strip_is_a_png_of_wrist_and_tactile_frames(tmp_path):
+    import cv2
+
+    from cdp_sim.strip import save_episode_strip
+
+    path = save_episode_strip("te_mini_umnl_6", 0, tmp_path / "strip.png", frames=3)
+    image = cv2.imread(str(path))
+    assert image is not None and image.shape[0] > 4 * 100 and image.shape[1] > 3 * 100
+    assert image.std() > 20  # not a blank canvas
+    assert list(tmp_path.iterdir()) == [path]  # written atomically, no temp file left
