@@ -102,8 +102,8 @@ class _SocketBuilder:
         outer_x, outer_y = self.half_x + self.t, self.half_y + self.t
         self.geoms.append(_box("socket_floor", (0, 0, -self.depth - 1.5 * MM), (outer_x, outer_y, 1.5 * MM),
                                s.socket_rgba, SOCKET_BITS, 0, "socket"))
-        self.geoms.append(_box("socket_base", (0, 0, -self.depth - 5 * MM), (outer_x + 2 * MM, outer_y + 2 * MM, 2 * MM),
-                               s.socket_rgba, VISUAL_BITS, 0))
+        base_half = (outer_x + 2 * MM, outer_y + 2 * MM, 2 * MM)
+        self.geoms.append(_box("socket_base", (0, 0, -self.depth - 5 * MM), base_half, s.socket_rgba, VISUAL_BITS, 0))
         pin_len = 0.6 * s.mating_depth_mm * MM
         for r in range(s.pin_rows):
             for col in range(s.pin_cols):
@@ -202,8 +202,8 @@ def _gripper_xml(spec: ConnectorSpec, cfg: SimConfig, layout: SceneLayout) -> st
     finger_top = palm_z
     finger_bottom = -pad / 2
     grey, black = (0.35, 0.36, 0.38, 1.0), (0.12, 0.12, 0.13, 1.0)
-    parts = [_box("palm", (0, 0, palm_z + 5 * MM), (max(W / 2 + 6 * MM, 15 * MM), D / 2 + gel + finger_t + 2 * MM, 5 * MM),
-                  grey, VISUAL_BITS, 2)]
+    palm_half = (max(W / 2 + 6 * MM, 15 * MM), D / 2 + gel + finger_t + 2 * MM, 5 * MM)
+    parts = [_box("palm", (0, 0, palm_z + 5 * MM), palm_half, grey, VISUAL_BITS, 2)]
     for name, sign in (("left", 1.0), ("right", -1.0)):
         y_finger = sign * (y_gel + gel + finger_t / 2)
         parts.append(_box(f"finger_{name}", (0, y_finger, (finger_top + finger_bottom) / 2),
@@ -281,8 +281,8 @@ def build_scene_xml(spec: ConnectorSpec, cfg: SimConfig) -> str:
   <worldbody>
     <light name="key" pos="0.05 -0.1 0.3" dir="-0.15 0.3 -1" diffuse="0.45 0.45 0.45" castshadow="false"/>
     <light name="fill" pos="-0.1 0.1 0.25" dir="0.3 -0.3 -1" diffuse="0.3 0.3 0.32" castshadow="false"/>
-    <geom name="bench" type="box" pos="0 0 {-layout.mating_depth_m - FLOOR_GAP_M - 7.5 * MM:.6g}" size="0.15 0.15 0.0005"
-          material="bench" {SOCKET_BITS} group="0" class="socket"/>
+    <geom name="bench" type="box" pos="0 0 {-layout.mating_depth_m - FLOOR_GAP_M - 7.5 * MM:.6g}"
+          size="0.15 0.15 0.0005" material="bench" {SOCKET_BITS} group="0" class="socket"/>
     <body name="socket" pos="0 0 0">
       {socket_xml}
     </body>

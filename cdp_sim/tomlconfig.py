@@ -65,7 +65,8 @@ def _coerce(hint: Any, value: Any, source: str, key: str) -> Any:
         item_hints = [args[0]] * len(value) if args[-1] is Ellipsis else list(args)
         if len(item_hints) != len(value):
             raise ConfigError(source, f"field '{key}' must have {len(item_hints)} entries, got {len(value)}")
-        return tuple(_coerce(h, v, source, f"{key}[{i}]") for i, (h, v) in enumerate(zip(item_hints, value, strict=True)))
+        pairs = enumerate(zip(item_hints, value, strict=True))
+        return tuple(_coerce(h, v, source, f"{key}[{i}]") for i, (h, v) in pairs)
     if origin in (typing.Union, types.UnionType):
         args = [a for a in typing.get_args(hint) if a is not type(None)]
         if value is None:
