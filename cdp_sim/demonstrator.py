@@ -7,6 +7,9 @@ emits the same (dx, dy, dz) increments a policy would, with the phase it is in.
 
 from __future__ import annotations
 
+import dataclasses
+import hashlib
+import json
 from dataclasses import dataclass
 
 import numpy as np
@@ -41,6 +44,13 @@ class DemonstratorStep:
 
 class ScriptedDemonstrator:
     name = "scripted"
+
+    def describe(self) -> dict:
+        """What an episode file records about its controller."""
+        cfg = dataclasses.asdict(self.cfg)
+        digest = hashlib.sha256(json.dumps(cfg, sort_keys=True).encode()).hexdigest()[:16]
+        thresholds = {k: cfg[k] for k in ("contact_force_n", "release_force_n", "mated_margin_m")}
+        return {"controller": self.name, "config_hash": digest, "thresholds": thresholds, "config": cfg}
 
     def __init__(self, controller: ControllerConfig, cfg: DemonstratorConfig | None = None):
         self.cfg = cfg or DemonstratorConfig()
@@ -79,3 +89,10 @@ class ScriptedDemonstrator:
             advanced = target[2] - c.insertion_speed_m_s * self.dt_s
             action[2] = max(advanced, tcp[2] - c.insertion_force_n / self.stiffness_z) - target[2]
         return DemonstratorStep(action, self.phase)
+
+
+def make_scripted_controller(env, argument: str | None) -> ScriptedDemonstrator:
+    """Controller factory registered as ``scripted`` (see ``cdp_data.controllers``)."""
+    if argument:
+        raise ValueError(f"the scripted controller takes no argument, got '{argument}'")
+    return ScriptedDemonstrator(env.cfg.controller)

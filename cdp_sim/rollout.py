@@ -1,13 +1,13 @@
 """Running one episode: an env, a controller (scripted demonstrator or policy) and optional observers.
 
 Anything with ``reset(obs, info)`` and ``act(obs, info) -> step`` (``step.action``, ``step.phase``)
-drives the env; a recorder gets every transition through ``on_step``.
+drives the env; observers (a recorder) see every transition.
 """
 
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Protocol
 
@@ -39,26 +39,43 @@ class EpisodeResult:
     peak_fz_n: float = 0.0
 
 
-StepObserver = Callable[[dict, dict, np.ndarray, str, dict], None]
+@dataclass
+class Transition:
+    """One policy step: the observation the action was chosen from, and what followed."""
+
+    obs: dict
+    info: dict
+    action: np.ndarray
+    phase: str
+    next_obs: dict
+    next_info: dict
+
+
+class EpisodeObserver(Protocol):
+    """Sees an episode as it runs (a recorder, a viewer)."""
+
+    def on_reset(self, obs: dict, info: dict) -> None: ...
+
+    def on_step(self, step: Transition) -> None: ...
 
 
 def run_episode(env: InsertionEnv, controller: EpisodeController, seed: int,
-                on_reset: Callable[[dict, dict], None] | None = None,
-                on_step: StepObserver | None = None) -> EpisodeResult:
-    """Roll out one episode. ``on_step(obs, info, action, phase, next_info)`` sees each transition."""
+                observers: Sequence[EpisodeObserver] = ()) -> EpisodeResult:
+    """Roll out one episode with ``controller``, showing every transition to ``observers``."""
     start = time.perf_counter()
     obs, info = env.reset(seed=seed)
     controller.reset(obs, info)
-    if on_reset:
-        on_reset(obs, info)
+    for observer in observers:
+        observer.on_reset(obs, info)
     phases, steps, peak = [], 0, 0.0
     next_info = info
     while True:
         decision = controller.act(obs, info)
         action = np.asarray(decision.action, dtype=np.float32)
         next_obs, _, terminated, truncated, next_info = env.step(action)
-        if on_step:
-            on_step(obs, info, action, decision.phase, next_info)
+        step = Transition(obs, info, action, decision.phase, next_obs, next_info)
+        for observer in observers:
+            observer.on_step(step)
         phases.append(decision.phase)
         peak = max(peak, float(np.abs(next_info["wrench_samples"][:, 2]).max()))
         steps += 1

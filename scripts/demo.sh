@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
-# The main job: set up, then collect scripted demos on every shipped connector, print their
-# outcomes and save a picture of one episode (demo/strip.png).
+# The main job: set up, then record scripted demos on every shipped connector as MCAP files
+# (demo/run/), print their outcomes and save a picture of one episode (demo/strip.png).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup_env.sh

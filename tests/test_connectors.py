@@ -75,9 +75,13 @@ def test_a_key_layout_that_mates_both_ways_is_rejected(tmp_path):
 
 
 def test_collect_runs_scripted_demos_and_writes_outcomes(tmp_path):
+    import json
+
     result = CliRunner().invoke(collect_main, ["--connector", "te_mini_umnl_4,usb_a", "--episodes", "2",
                                                "--seed", "3", "--out", str(tmp_path)])
     assert result.exit_code == 0, result.output
     assert "4/4 succeeded" in result.output
-    rows = (tmp_path / "episodes.jsonl").read_text().splitlines()
-    assert len(rows) == 4 and '"seed": 4' in rows[1]
+    rows = json.loads((tmp_path / "index.json").read_text())["episodes"]
+    assert [(r["connector"], r["seed"]) for r in rows] == [
+        ("te_mini_umnl_4", 3), ("te_mini_umnl_4", 4), ("usb_a", 3), ("usb_a", 4)]
+    assert sorted(p.name for p in tmp_path.glob("*.mcap")) == [r["file"] for r in rows]

@@ -1,0 +1,86 @@
+"""Crash-safe writing of one episode as a ROS 2 MCAP file.
+
+The file is written under ``<name>.partial`` and renamed into place by ``finish``; the writer closes
+an MCAP chunk and flushes at least once a second, so a killed recorder leaves a ``.partial`` file
+whose complete chunks the reader can recover.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from pathlib import Path
+
+from mcap.writer import CompressionType, Writer
+
+from cdp_data import ros2
+from cdp_data.topics import CONTRACT, DEFAULT_TOPIC_MAP
+
+PARTIAL_SUFFIX = ".partial"
+EPISODE_METADATA = "contactdp.episode"
+FORMAT_VERSION = "1"
+
+
+def partial_path(path: Path) -> Path:
+    return path.with_name(path.name + PARTIAL_SUFFIX)
+
+
+class EpisodeWriter:
+    def __init__(self, path: str | Path, flush_interval_s: float = 1.0):
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._partial = partial_path(self.path)
+        self._file = self._partial.open("wb")
+        self._writer = Writer(self._file, chunk_size=512 * 1024, compression=CompressionType.ZSTD)
+        self._writer.start(profile="ros2", library=f"contactdp/{FORMAT_VERSION}")
+        self._schemas: dict[str, int] = {}
+        self._channels: dict[str, int] = {}
+        self._flush_interval_s = flush_interval_s
+        self._last_flush = time.monotonic()
+        self.message_count = 0
+
+    def _channel(self, key: str, msgtype: str) -> int:
+        if key not in self._channels:
+            if msgtype not in self._schemas:
+                self._schemas[msgtype] = self._writer.register_schema(
+                    msgtype, "ros2msg", ros2.schema_text(msgtype).encode())
+            self._channels[key] = self._writer.register_channel(
+                DEFAULT_TOPIC_MAP.topic(key), "cdr", self._schemas[msgtype],
+                metadata={"offered_qos_profiles": ros2.OFFERED_QOS_PROFILES})
+        return self._channels[key]
+
+    def write(self, key: str, message, stamp_ns: int) -> None:
+        """Write a contract stream's message; log and publish time are its stamp (sim time)."""
+        msgtype = message.__msgtype__
+        if msgtype not in CONTRACT[key].types:
+            raise ValueError(f"stream '{key}' takes {CONTRACT[key].types}, not {msgtype}")
+        self._writer.add_message(self._channel(key, msgtype), log_time=stamp_ns, publish_time=stamp_ns,
+                                 data=ros2.serialize(message), sequence=self.message_count)
+        self.message_count += 1
+        if time.monotonic() - self._last_flush >= self._flush_interval_s:
+            self.flush()
+
+    def flush(self) -> None:
+        self._writer.flush()
+        os.fsync(self._file.fileno())
+        self._last_flush = time.monotonic()
+
+    def add_metadata(self, name: str, values: dict) -> None:
+        """MCAP metadata holds strings: non-string values are stored as JSON."""
+        self._writer.add_metadata(name, {k: v if isinstance(v, str) else json.dumps(v) for k, v in values.items()})
+
+    def finish(self) -> Path:
+        """Write the summary, then move the file to its final name."""
+        self._writer.finish()
+        self._file.flush()
+        os.fsync(self._file.fileno())
+        self._file.close()
+        os.replace(self._partial, self.path)
+        return self.path
+
+    def abort(self) -> None:
+        """Close without finishing: the ``.partial`` file stays, clearly marked as incomplete."""
+        if not self._file.closed:
+            self._writer.flush()
+            self._file.close()
