@@ -84,6 +84,8 @@ class EpisodeRecorder:
             "termination_reason": result.termination_reason,
             "duration_s": f"{result.duration_s:.4f}",
             "thresholds": self.thresholds,
+            # z_th of the paper's insertion phase: the TCP height at which this plug is fully mated.
+            "mated_tcp_z_m": info.get("privileged", {}).get("mated_tcp_z_m"),
             "sim_config": dataclass_to_dict(sim_config),
         })
         return self.writer.finish()

@@ -34,6 +34,8 @@ class DemonstratorConfig:
     approach_speed_m_s: float = 0.01
     insertion_speed_m_s: float = 0.01
     mated_margin_m: float = 0.0005  # z_th: insertion is done when z_r < mated height + this
+    # The thresholds act on the median Fz of the wrench samples in this window before each step.
+    force_filter_window_s: float = 0.006
 
 
 @dataclass
@@ -65,9 +67,16 @@ class ScriptedDemonstrator:
         self._aligned_xy = np.asarray(info["privileged"]["aligned_tcp_xy_m"], dtype=float)
         self._mated_z = float(info["privileged"]["mated_tcp_z_m"])
 
+    def _filtered_fz(self, obs: dict, info: dict) -> float:
+        if "wrench_samples" not in info:  # the first step: only the reset observation
+            return float(obs["wrench"][2])
+        times = info["sample_times_s"]
+        recent = times > times[-1] - self.cfg.force_filter_window_s
+        return float(np.median(info["wrench_samples"][recent, 2]))
+
     def act(self, obs: dict, info: dict) -> DemonstratorStep:
         c = self.cfg
-        fz = float(obs["wrench"][2])
+        fz = self._filtered_fz(obs, info)
         tcp = obs["tcp_pos"].astype(float)
         target = obs["target_pos"].astype(float)
         if self.phase == "approach" and fz > c.contact_force_n:

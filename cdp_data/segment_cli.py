@@ -1,0 +1,117 @@
+"""``cdp-segment``: label phases from force thresholds and turn episodes into training shards."""
+
+from __future__ import annotations
+
+import sys
+from collections import Counter
+from pathlib import Path
+
+import click
+
+from cdp_data.errors import EpisodeFileError, TopicMapError
+from cdp_data.mcap_reader import read_episode
+from cdp_data.segment import SegmentConfig, UnsegmentableEpisode, check_against_demonstrator, segment_episode
+from cdp_data.shards import TACTILE, WRIST, ShardWriter
+from cdp_data.topics import DEFAULT_TOPIC_MAP, load_topic_map
+from cdp_sim.errors import ConfigError
+from cdp_sim.tomlconfig import dataclass_from_dict, read_toml
+
+
+def episode_files(inputs: tuple[Path, ...]) -> list[Path]:
+    files = []
+    for path in inputs:
+        files.extend(sorted(path.glob("*.mcap")) if path.is_dir() else [path])
+    return files
+
+
+def _fail(message: str) -> None:
+    click.echo(f"cdp-segment: error: {message}", err=True)
+    sys.exit(2)
+
+
+@click.command()
+@click.argument("runs", nargs=-1, required=True, type=click.Path(exists=True, path_type=Path))
+@click.option("--out", type=click.Path(file_okay=False, path_type=Path), required=True, help="Dataset directory.")
+@click.option("--topic-map", type=click.Path(dir_okay=False, path_type=Path), default=None,
+              help="TOML file mapping the topic contract onto the recordings' topic names.")
+@click.option("--rate", "rate_hz", default=10.0, show_default=True, type=float, help="Rows per second (policy rate).")
+@click.option("--config", "config_path", type=click.Path(dir_okay=False, path_type=Path), default=None,
+              help="Segmentation thresholds (TOML with the fields of SegmentConfig).")
+@click.option("--check", is_flag=True, help="Compare the boundaries with the demonstrator's own phase log.")
+@click.option("--no-tactile", is_flag=True, help="Leave the tactile images out (recordings without tactile pads).")
+@click.option("--format", "fmt", type=click.Choice(["parquet", "lerobot"]), default="parquet", show_default=True,
+              help="Our shards (for cdp-train), or a LeRobot v3 dataset.")
+def main(runs: tuple[Path, ...], out: Path, topic_map: Path | None, rate_hz: float, config_path: Path | None,
+         check: bool, no_tactile: bool, fmt: str) -> None:
+    """Segment episode files (RUNS: run directories or .mcap files) and add them to a dataset."""
+    try:
+        mapping = load_topic_map(topic_map) if topic_map else DEFAULT_TOPIC_MAP
+        cfg = dataclass_from_dict(SegmentConfig, read_toml(config_path), str(config_path)) if config_path \
+            else SegmentConfig()
+    except (TopicMapError, ConfigError) as err:
+        _fail(str(err))
+    image_features = [WRIST] if no_tactile else [WRIST, *TACTILE]
+    files = episode_files(runs)
+    if not files:
+        _fail(f"no .mcap episode files in {', '.join(map(str, runs))}")
+    if fmt == "lerobot":
+        from cdp_data.lerobot_export import LeRobotWriter
+
+        writer = LeRobotWriter(out, rate_hz, image_features)
+    else:
+        try:
+            writer = ShardWriter(out, rate_hz, image_features)
+        except ValueError as err:
+            _fail(str(err))
+    skipped: list[tuple[str, str]] = []
+    checks, phase_rows, already = [], Counter(), 0
+    with click.progressbar(files, label="episodes", show_eta=True, show_pos=True) as bar:
+        for path in bar:
+            source = str(path.resolve())
+            if writer.has_source(source):
+                already += 1
+                continue
+            try:
+                episode = read_episode(path, mapping)
+                missing = writer.missing_images(episode)
+                if missing:
+                    raise UnsegmentableEpisode(f"missing topic {mapping.topic(missing[0])} ({missing[0]})")
+                seg = segment_episode(episode, rate_hz, cfg)
+            except EpisodeFileError as err:
+                skipped.append((path.name, err.problem))
+                continue
+            except UnsegmentableEpisode as err:
+                skipped.append((path.name, str(err)))
+                continue
+            if episode.recovery:
+                skipped.append((path.name, f"{episode.recovery} (kept the recovered part)"))
+            if check and (result := check_against_demonstrator(episode, seg)):
+                checks.append(result)
+            writer.add(episode, seg, source)
+            phase_rows.update(seg.phases)
+    writer.commit()
+    added = sum(phase_rows.values())
+    click.echo(f"{len(files) - len(skipped) - already} episodes added ({added} rows at {rate_hz:g} Hz) -> {out}"
+               + (f"; {already} already in the dataset" if already else ""))
+    click.echo("phases: " + (", ".join(f"{p} {n}" for p, n in phase_rows.most_common()) or "none"))
+    for name, reason in skipped:
+        click.echo(f"skipped {name}: {reason}")
+    if check:
+        _print_check(checks)
+
+
+def _print_check(checks) -> None:
+    if not checks:
+        click.echo("check: no episode has a demonstrator phase log")
+        return
+    agree = sum(c.agrees for c in checks)
+    click.echo(f"check: boundaries within one control step of the demonstrator's on {agree}/{len(checks)} "
+               f"episodes ({100 * agree / len(checks):.1f} %)")
+    for name in ("alignment", "insertion"):
+        diffs = Counter(getattr(c, f"{name}_diff") for c in checks)
+        table = ", ".join(f"{d:+d}: {n}" for d, n in sorted(diffs.items()))
+        click.echo(f"  {name} start, segmented minus demonstrator (steps): {table}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,241 @@
+"""Training shards: episodes as Parquet rows at a fixed policy rate, plus a dataset manifest.
+
+Layout of a dataset directory::
+
+    manifest.json              schema version, rate, features, normalization stats, episode table
+    data/shard-00000.parquet   one file per `cdp-segment` run that added episodes; a row group per episode
+    labels/<episode>.parquet   per-episode phase labels (a sidecar: the raw MCAP is never rewritten)
+
+Columns follow LeRobot's naming. Images are stored encoded: the wrist camera as the JPEG recorded
+in the episode (not re-encoded), tactile pads as PNG (lossless, because the policy subtracts the
+first frame). Vectors are fixed-size lists of float32. Adding episodes writes new files only; the
+manifest is replaced atomically last, so an interrupted run leaves the previous dataset valid.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from cdp_data.mcap_reader import Episode, SynchronizedSteps
+from cdp_data.segment import Segmentation
+
+SCHEMA_VERSION = 1
+MANIFEST = "manifest.json"
+WRIST = "observation.images.wrist"
+TACTILE = ("observation.images.tactile_left", "observation.images.tactile_right")
+VECTOR_FEATURES = {"observation.wrench": 6, "observation.state": 6, "action": 3}
+IMAGE_SOURCES = {WRIST: ("wrist_image", "jpeg"), TACTILE[0]: ("tactile_left_image", "png"),
+                 TACTILE[1]: ("tactile_right_image", "png")}
+ROW_GROUP_ROWS = 256
+
+
+def arrow_schema(image_features: list[str]) -> pa.Schema:
+    fields = [pa.field(name, pa.binary()) for name in image_features]
+    fields += [pa.field(name, pa.list_(pa.float32(), n)) for name, n in VECTOR_FEATURES.items()]
+    fields += [pa.field("timestamp", pa.float32()), pa.field("frame_index", pa.int64()),
+               pa.field("episode_index", pa.int64()), pa.field("index", pa.int64()),
+               pa.field("phase", pa.dictionary(pa.int32(), pa.string())),
+               pa.field("connector", pa.dictionary(pa.int32(), pa.string()))]
+    return pa.schema(fields, metadata={"contactdp.schema_version": str(SCHEMA_VERSION)})
+
+
+def _encoded_frames(episode: Episode, steps: SynchronizedSteps, key: str, fmt: str) -> list[bytes]:
+    images = episode.images[key]
+    out = []
+    for i in steps.index[key]:
+        if images.encodings[i] == fmt:
+            out.append(images.payloads[i])
+        else:
+            ext = ".jpg" if fmt == "jpeg" else ".png"
+            out.append(cv2.imencode(ext, cv2.cvtColor(images.frame(i), cv2.COLOR_RGB2BGR))[1].tobytes())
+    return out
+
+
+def _actions(episode: Episode, steps: SynchronizedSteps) -> np.ndarray:
+    """The increment commanded at each step; zero after the last command (the final observation).
+    A bag without an action channel gets the increments of its virtual target instead."""
+    times = steps.times_ns
+    if "action" in episode.series:
+        action = episode.series["action"]
+        values = steps.values("action").copy()
+        values[times < action.stamps_ns[0]] = 0.0
+        period = np.median(np.diff(times)) if len(times) > 1 else 0
+        values[times > action.stamps_ns[-1] + period / 2] = 0.0
+        return values
+    if "target_pose" in episode.series:
+        target = steps.values("target_pose")
+        return np.vstack([np.diff(target, axis=0), np.zeros((1, 3))])
+    return np.zeros((len(times), 3))
+
+
+def episode_columns(episode: Episode, seg: Segmentation, image_features: list[str]) -> dict[str, list | np.ndarray]:
+    """One row per synchronized step of a segmented episode (without the dataset-wide indices)."""
+    steps = seg.steps
+    tcp = steps.values("tcp_pose")
+    target = steps.values("target_pose") if "target_pose" in episode.series else tcp
+    columns: dict = {name: _encoded_frames(episode, steps, *IMAGE_SOURCES[name]) for name in image_features}
+    columns["observation.wrench"] = steps.values("wrench").astype(np.float32)
+    columns["observation.state"] = np.hstack([tcp, target]).astype(np.float32)
+    columns["action"] = _actions(episode, steps).astype(np.float32)
+    columns["timestamp"] = ((seg.times_ns - seg.times_ns[0]) / 1e9).astype(np.float32)
+    columns["frame_index"] = np.arange(len(seg.times_ns), dtype=np.int64)
+    columns["phase"] = seg.phases
+    return columns
+
+
+def _table(columns: dict, schema: pa.Schema, episode_index: int, first_index: int, connector: str) -> pa.Table:
+    n = len(columns["frame_index"])
+    arrays = []
+    for f in schema:
+        name = f.name
+        if name in VECTOR_FEATURES:
+            flat = pa.array(np.asarray(columns[name], dtype=np.float32).ravel(), pa.float32())
+            arrays.append(pa.FixedSizeListArray.from_arrays(flat, VECTOR_FEATURES[name]))
+        elif name == "episode_index":
+            arrays.append(pa.array(np.full(n, episode_index, dtype=np.int64)))
+        elif name == "index":
+            arrays.append(pa.array(np.arange(first_index, first_index + n, dtype=np.int64)))
+        elif name == "connector":
+            arrays.append(pa.array([connector] * n).dictionary_encode())
+        elif name == "phase":
+            arrays.append(pa.array(columns["phase"]).dictionary_encode())
+        else:
+            arrays.append(pa.array(columns[name], f.type))
+    return pa.Table.from_arrays(arrays, schema=schema)
+
+
+@dataclass
+class RunningStats:
+    """Per-dimension min/max/mean/std that can be merged across incremental runs."""
+
+    count: int
+    total: np.ndarray
+    total_sq: np.ndarray
+    minimum: np.ndarray
+    maximum: np.ndarray
+
+    @classmethod
+    def of(cls, values: np.ndarray) -> RunningStats:
+        v = np.asarray(values, dtype=np.float64)
+        return cls(len(v), v.sum(0), (v**2).sum(0), v.min(0), v.max(0))
+
+    def merged(self, other: RunningStats) -> RunningStats:
+        return RunningStats(self.count + other.count, self.total + other.total, self.total_sq + other.total_sq,
+                            np.minimum(self.minimum, other.minimum), np.maximum(self.maximum, other.maximum))
+
+    def as_dict(self) -> dict:
+        mean = self.total / self.count
+        std = np.sqrt(np.maximum(self.total_sq / self.count - mean**2, 0.0))
+        return {"min": self.minimum.tolist(), "max": self.maximum.tolist(), "mean": mean.tolist(),
+                "std": std.tolist(), "count": self.count, "sum": self.total.tolist(), "sum_sq": self.total_sq.tolist()}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> RunningStats:
+        return cls(int(d["count"]), np.array(d["sum"]), np.array(d["sum_sq"]), np.array(d["min"]), np.array(d["max"]))
+
+
+def load_manifest(root: Path) -> dict | None:
+    path = root / MANIFEST
+    return json.loads(path.read_text()) if path.is_file() else None
+
+
+def _atomic_write(path: Path, write) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    write(tmp)
+    os.replace(tmp, path)
+
+
+class ShardWriter:
+    """Adds segmented episodes to a dataset directory: one new shard per run, then a new manifest."""
+
+    def __init__(self, root: str | Path, rate_hz: float, image_features: list[str]):
+        self.root = Path(root)
+        self.manifest = load_manifest(self.root) or {
+            "schema_version": SCHEMA_VERSION, "rate_hz": rate_hz, "features": {}, "stats": {},
+            "episodes": [], "shards": []}
+        if self.manifest["schema_version"] != SCHEMA_VERSION:
+            raise ValueError(f"{self.root / MANIFEST}: schema version {self.manifest['schema_version']}, "
+                             f"this cdp-segment writes {SCHEMA_VERSION}")
+        if abs(self.manifest["rate_hz"] - rate_hz) > 1e-9:
+            raise ValueError(f"{self.root / MANIFEST}: dataset rate is {self.manifest['rate_hz']} Hz, not {rate_hz} Hz")
+        known = [f for f in self.manifest["features"] if f.startswith("observation.images.")]
+        self.image_features = known or image_features
+        self.schema = arrow_schema(self.image_features)
+        self._sources = {e["source"] for e in self.manifest["episodes"]}
+        self._tables: list[pa.Table] = []
+        self._new_episodes: list[dict] = []
+        self._labels: dict[str, pa.Table] = {}
+        self._stats = {k: RunningStats.from_dict(v) for k, v in self.manifest["stats"].items()}
+        self._next_episode = len(self.manifest["episodes"])
+        self._next_row = sum(e["length"] for e in self.manifest["episodes"])
+        shard_no = len(self.manifest["shards"])
+        self.shard_name = f"data/shard-{shard_no:05d}.parquet"
+
+    def has_source(self, source: str) -> bool:
+        return source in self._sources
+
+    def missing_images(self, episode: Episode) -> list[str]:
+        return [IMAGE_SOURCES[f][0] for f in self.image_features if IMAGE_SOURCES[f][0] not in episode.images]
+
+    def add(self, episode: Episode, seg: Segmentation, source: str) -> dict:
+        columns = episode_columns(episode, seg, self.image_features)
+        connector = seg.facts["connector"]
+        table = _table(columns, self.schema, self._next_episode, self._next_row, connector)
+        n = table.num_rows
+        for name in VECTOR_FEATURES:
+            stats = RunningStats.of(columns[name])
+            self._stats[name] = self._stats[name].merged(stats) if name in self._stats else stats
+        phases = {}
+        for phase, t in zip(seg.phases, columns["timestamp"], strict=True):
+            span = phases.setdefault(phase, [float(t), float(t)])
+            span[1] = float(t)
+        label_name = f"labels/{Path(source).stem}.parquet"
+        row = {"episode_index": self._next_episode, "connector": connector, "outcome": seg.facts["outcome"],
+               "termination_reason": seg.facts["termination_reason"], "duration_s": seg.facts["duration_s"],
+               "fz_mean_n": seg.facts["fz_mean_n"], "fz_max_n": seg.facts["fz_max_n"], "phases": phases,
+               "row_from": self._next_row, "row_to": self._next_row + n, "length": n, "shard": self.shard_name,
+               "labels": label_name, "source": source}
+        self._tables.append(table)
+        self._labels[label_name] = pa.table({"timestamp": columns["timestamp"],
+                                             "phase": pa.array(seg.phases).dictionary_encode()})
+        self._new_episodes.append(row)
+        self._sources.add(source)
+        self._next_episode += 1
+        self._next_row += n
+        return row
+
+    def commit(self) -> None:
+        """Write the shard and labels under temporary names, rename them, then replace the manifest."""
+        if not self._tables:
+            return
+        (self.root / "data").mkdir(parents=True, exist_ok=True)
+        (self.root / "labels").mkdir(parents=True, exist_ok=True)
+
+        def write_shard(tmp: Path) -> None:
+            with pq.ParquetWriter(tmp, self.schema, compression="zstd") as writer:
+                for table in self._tables:  # a row group per episode (split when long)
+                    writer.write_table(table, row_group_size=ROW_GROUP_ROWS)
+
+        _atomic_write(self.root / self.shard_name, write_shard)
+        for name, table in self._labels.items():
+            _atomic_write(self.root / name, lambda tmp, t=table: pq.write_table(t, tmp, compression="zstd"))
+        manifest = dict(self.manifest)
+        manifest["features"] = {
+            **{name: {"dtype": "image", "encoding": IMAGE_SOURCES[name][1]} for name in self.image_features},
+            **{name: {"dtype": "float32", "shape": [n]} for name, n in VECTOR_FEATURES.items()},
+            "timestamp": {"dtype": "float32", "shape": [1]}, "phase": {"dtype": "string"},
+            "connector": {"dtype": "string"}}
+        manifest["stats"] = {k: v.as_dict() for k, v in self._stats.items()}
+        manifest["episodes"] = manifest["episodes"] + self._new_episodes
+        manifest["shards"] = manifest["shards"] + [self.shard_name]
+        _atomic_write(self.root / MANIFEST, lambda tmp: tmp.write_text(json.dumps(manifest, indent=1)))
+        self.manifest = manifest
+        self._tables, self._new_episodes, self._labels = [], [], {}
