@@ -82,16 +82,17 @@ _ENVS: dict = {}
 
 def record_episode(job: Job, out: Path, cfg: SimConfig) -> dict:
     """Run and record one episode (in this process); returns its index row."""
-    from cdp_data.controllers import make_controller
+    from cdp_data.controllers import controller_factory
     from cdp_data.recorder import EpisodeRecorder
     from cdp_sim.env import InsertionEnv
     from cdp_sim.rollout import run_episode
 
+    make_controller = controller_factory(job.controller)  # before the env: see controller_factory
     key = (job.connector, id(cfg))
     if key not in _ENVS:
         _ENVS[key] = InsertionEnv(job.connector, cfg)
     env = _ENVS[key]
-    controller = make_controller(job.controller, env)
+    controller = make_controller(env)
     description = controller.describe()
     recorder = EpisodeRecorder(out / job.filename, controller=job.controller,
                                controller_config_hash=description["config_hash"],

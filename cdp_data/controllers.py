@@ -19,12 +19,23 @@ def available_controllers() -> list[str]:
     return sorted(ep.name for ep in entry_points(group=GROUP))
 
 
-def make_controller(spec: str, env):
+def controller_factory(spec: str):
+    """The registered factory for ``NAME[:ARGUMENT]`` and its argument.
+
+    Load it before creating an environment: a factory that imports torch (the policy runner) would
+    otherwise load CUDA/triton libraries into a process that already holds an EGL context, which
+    crashes some Mesa builds.
+    """
     name, _, argument = spec.partition(":")
     found = [ep for ep in entry_points(group=GROUP) if ep.name == name]
     if not found:
         raise ControllerError(f"unknown controller '{name}' (available: {', '.join(available_controllers())})")
-    try:
-        return found[0].load()(env, argument or None)
-    except (ValueError, OSError) as err:
-        raise ControllerError(f"controller '{spec}': {err}") from None
+    factory = found[0].load()
+
+    def make(env):
+        try:
+            return factory(env, argument or None)
+        except (ValueError, OSError) as err:
+            raise ControllerError(f"controller '{spec}': {err}") from None
+
+    return make

@@ -29,7 +29,8 @@ def decode_image(payload: bytes) -> np.ndarray:
 class WindowDataset(torch.utils.data.Dataset):
     def __init__(self, root: str | Path, n_obs_steps: int = 2, horizon: int = 16,
                  connectors: Iterable[str] | None = None, outcomes: Iterable[str] | None = ("success",),
-                 phases: Iterable[str] | None = None, image_features: Iterable[str] | None = None):
+                 phases: Iterable[str] | None = None, image_features: Iterable[str] | None = None,
+                 episodes: Iterable[int] | None = None):
         self.root = Path(root)
         manifest = load_manifest(self.root)
         if manifest is None:
@@ -53,7 +54,8 @@ class WindowDataset(torch.utils.data.Dataset):
 
         keep = {e["episode_index"] for e in manifest["episodes"]
                 if (connectors is None or e["connector"] in set(connectors))
-                and (outcomes is None or e["outcome"] in set(outcomes))}
+                and (outcomes is None or e["outcome"] in set(outcomes))
+                and (episodes is None or e["episode_index"] in set(episodes))}
         starts, stops, obs_idx, act_idx = [], [], [], []
         row = 0
         for e in manifest["episodes"]:

@@ -228,8 +228,12 @@ class ShardWriter:
         for name, table in self._labels.items():
             _atomic_write(self.root / name, lambda tmp, t=table: pq.write_table(t, tmp, compression="zstd"))
         manifest = dict(self.manifest)
+        first = self._tables[0]
+        shapes = {name: list(cv2.imdecode(np.frombuffer(first.column(name)[0].as_py(), np.uint8),
+                                          cv2.IMREAD_COLOR).shape) for name in self.image_features}
         manifest["features"] = {
-            **{name: {"dtype": "image", "encoding": IMAGE_SOURCES[name][1]} for name in self.image_features},
+            **{name: {"dtype": "image", "encoding": IMAGE_SOURCES[name][1], "shape": shapes[name]}
+               for name in self.image_features},
             **{name: {"dtype": "float32", "shape": [n]} for name, n in VECTOR_FEATURES.items()},
             "timestamp": {"dtype": "float32", "shape": [1]}, "phase": {"dtype": "string"},
             "connector": {"dtype": "string"}}

@@ -140,7 +140,7 @@ class InsertionEnv(gym.Env):
         self.ft.tare(self.ft.measure(raw[settle_ticks // 2:], rng))
         self._time_s = 0.0
         obs = self._observe(self.ft.measure(raw[-1], rng))
-        info = {"time_s": 0.0, "success": False, "termination_reason": None, "draw": self.draw.as_dict(),
+        info = {"time_s": 0.0, "success": False, "termination_reason": None, "seed": seed, "draw": self.draw.as_dict(),
                 "privileged": dict(self._privileged), "connector": self.spec_connector.name}
         return obs, info
 
