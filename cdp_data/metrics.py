@@ -1,0 +1,263 @@
+"""The paper's evaluation metrics, computed from an episode's recorded streams.
+
+Per episode (``episode_metrics``), from the wrench and TCP pose as recorded, so a real robot's bag
+gives the same numbers as a sim log:
+
+- **Window**: the whole episode, from the first to the last ``header.stamp`` of the wrench stream.
+- **Fz**: the recorded ``wrench`` z force in N, taken as the topic contract defines it: tared at
+  episode start, **+Fz when the environment pushes the plug up** (pressing on the socket reads
+  positive). No offset is subtracted here; a bag from an untared sensor must be tared upstream.
+- **Mean vertical force F̄z**: the time average of Fz over the window, the trapezoid integral of Fz
+  over time divided by the window's duration — not the sample mean, so a wrench stream whose rate
+  varies (a real driver's jitter, dropped samples) does not weight some stretches more than others.
+- **Peak vertical force Fz^max**: the largest Fz sample in the window (signed: a pull on the plug,
+  Fz < 0, is not a contact load on the socket). The rollout's ``peak_fz_n`` in ``index.json`` is the
+  largest ``|Fz|``; the two differ only when the largest excursion is a pull.
+- **Completion time T**: from the first wrench stamp to the moment of success. A recorded episode
+  stops when it succeeds, so for an outcome read from the file's metadata this is the window's
+  duration; for success judged from a mated height (below) it is the first TCP stamp at or below it.
+
+Outcome: success or failure is a fact about the task (is the plug mated?) that force and pose alone
+cannot establish reliably — the simulator decides it from the plug tip's true position in the socket,
+which no sensor stream carries. So it is read from the episode's metadata (``outcome``,
+``termination_reason``), which the recorder writes and which a real robot's operator can supply. A
+bag without that metadata takes it from the run's sidecar ``episodes.toml`` (see ``Sidecar``): an
+explicit outcome, or a mated height (``mated_tcp_z_m``, the episode's own metadata first) — success
+when the measured TCP z reaches it. With neither, the outcome is ``unknown``: the episode counts in
+the force statistics over all episodes but not in the success rate or the success-only columns.
+
+Per group (``group_metrics``), as in the paper's Tables I/II: S = N_succ / N_eps (episodes of known
+outcome), T̄s over successful episodes, F̄z and Fz^max over all and over successful episodes, each as
+mean ± sample standard deviation (ddof = 1; undefined for fewer than two episodes), and the count
+of each termination reason.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import Counter
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from cdp_data.errors import EpisodeFileError
+from cdp_data.mcap_reader import Episode
+from cdp_sim.errors import ConfigError
+from cdp_sim.tomlconfig import read_toml
+
+SIDECAR_NAME = "episodes.toml"
+GROUP_KEYS = ("connector", "controller", "run")
+OUTCOMES = ("success", "failure", "unknown")
+_SIDECAR_FIELDS = {"connector": str, "controller": str, "outcome": str, "termination_reason": str,
+                   "mated_tcp_z_m": float}
+
+
+@dataclass(frozen=True)
+class EpisodeFacts:
+    """What the recording cannot measure: the episode's labels and its outcome, if known."""
+
+    connector: str = "unknown"
+    controller: str = "unknown"
+    seed: int | None = None
+    outcome: str = "unknown"
+    termination_reason: str = "unknown"
+    mated_tcp_z_m: float | None = None  # success when the measured TCP z is at or below this
+    source: str = "none"  # where the outcome came from: "metadata", "sidecar", "mated height", "none"
+
+
+@dataclass(frozen=True)
+class Sidecar:
+    """A run's ``episodes.toml``: facts for bags without episode metadata. Top-level keys apply to
+    every episode of the run; an ``[episodes."FILE.mcap"]`` table overrides them for one file::
+
+        connector = "te_mini_umnl_6"
+        controller = "policy:vft"
+        mated_tcp_z_m = 0.0131          # success when the TCP z gets this low (world frame, m)
+        [episodes."bag_007.mcap"]
+        outcome = "failure"
+        termination_reason = "operator_stop"
+    """
+
+    defaults: dict = field(default_factory=dict)
+    episodes: dict[str, dict] = field(default_factory=dict)
+
+    def for_file(self, name: str) -> dict:
+        return {**self.defaults, **self.episodes.get(name, {})}
+
+
+def read_sidecar(run_dir: Path) -> Sidecar:
+    """The run's sidecar, empty when there is none; a malformed one raises ``ConfigError``."""
+    path = run_dir / SIDECAR_NAME
+    if not path.is_file():
+        return Sidecar()
+    data = read_toml(path)
+    episodes = data.pop("episodes", {})
+    if not isinstance(episodes, dict):
+        raise ConfigError(str(path), "'episodes' must hold one table per file")
+    _check_sidecar_table(path, "", data)
+    for name, table in episodes.items():
+        if not isinstance(table, dict):
+            raise ConfigError(str(path), f"'episodes.\"{name}\"' must be a table")
+        _check_sidecar_table(path, f'episodes."{name}".', table)
+    return Sidecar(data, episodes)
+
+
+def _check_sidecar_table(path: Path, prefix: str, table: dict) -> None:
+    for key, value in table.items():
+        kind = _SIDECAR_FIELDS.get(key)
+        if kind is None:
+            raise ConfigError(str(path), f"unknown key '{prefix}{key}' (known: {', '.join(_SIDECAR_FIELDS)})")
+        if not isinstance(value, kind) and not (kind is float and isinstance(value, int)):
+            raise ConfigError(str(path), f"'{prefix}{key}' must be a {kind.__name__}")
+        if key == "outcome" and value not in OUTCOMES:
+            raise ConfigError(str(path), f"'{prefix}outcome' must be one of {', '.join(OUTCOMES)}")
+
+
+def episode_facts(metadata: dict, sidecar: dict | None = None) -> EpisodeFacts:
+    """The episode's facts: its metadata first, the sidecar for whatever the metadata lacks."""
+    side = sidecar or {}
+    seed = metadata.get("seed")
+    labels = {k: str(metadata.get(k) or side.get(k) or "unknown") for k in ("connector", "controller")}
+    mated = metadata.get("mated_tcp_z_m")  # sim logs record it; a real bag's comes from the sidecar
+    mated = side.get("mated_tcp_z_m") if mated is None else mated
+    mated = None if mated is None else float(mated)
+    if metadata.get("outcome") in ("success", "failure"):
+        return EpisodeFacts(**labels, seed=_int_or_none(seed), outcome=metadata["outcome"],
+                            termination_reason=str(metadata.get("termination_reason") or metadata["outcome"]),
+                            mated_tcp_z_m=mated, source="metadata")
+    if side.get("outcome") in ("success", "failure"):
+        return EpisodeFacts(**labels, seed=_int_or_none(seed), outcome=side["outcome"],
+                            termination_reason=side.get("termination_reason", side["outcome"]),
+                            mated_tcp_z_m=mated, source="sidecar")
+    return EpisodeFacts(**labels, seed=_int_or_none(seed), mated_tcp_z_m=mated,
+                        source="mated height" if mated is not None else "none")
+
+
+def _int_or_none(value) -> int | None:
+    try:
+        return int(value)
+    except (TypeError, ValueError):
+        return None
+
+
+@dataclass(frozen=True)
+class EpisodeMetrics:
+    file: str
+    run: str
+    connector: str
+    controller: str
+    seed: int | None
+    outcome: str  # "success", "failure" or "unknown"
+    termination_reason: str
+    outcome_source: str
+    completion_time_s: float
+    mean_fz_n: float
+    peak_fz_n: float
+    duration_s: float
+    wrench_samples: int
+
+    @property
+    def success(self) -> bool:
+        return self.outcome == "success"
+
+    def key(self, by: Sequence[str]) -> tuple[str, ...]:
+        return tuple(str(getattr(self, k)) for k in by)
+
+
+def time_average(stamps_ns: np.ndarray, values: np.ndarray) -> float:
+    """Trapezoid integral of ``values`` over time, divided by the time spanned."""
+    dt_s = np.diff(stamps_ns).astype(np.float64) / 1e9
+    return float(np.sum((values[1:] + values[:-1]) * dt_s) / 2.0 / np.sum(dt_s))
+
+
+def episode_metrics(episode: Episode, run: str = "", sidecar: dict | None = None) -> EpisodeMetrics:
+    """The paper's per-episode metrics; raises ``EpisodeFileError`` when the wrench cannot give them."""
+    wrench = episode.series.get("wrench")
+    if wrench is None:
+        raise EpisodeFileError(episode.path, "no wrench stream: the force metrics need it")
+    if len(wrench.stamps_ns) < 2:
+        raise EpisodeFileError(episode.path, f"wrench has {len(wrench.stamps_ns)} sample(s): no time span "
+                                             "to average the force over")
+    facts = episode_facts(episode.metadata, sidecar)
+    stamps, fz = wrench.stamps_ns, wrench.values[:, 2]
+    start, end = int(stamps[0]), int(stamps[-1])
+    outcome, reason, done = facts.outcome, facts.termination_reason, end
+    if facts.source == "mated height":
+        outcome, reason, done = _judge_by_height(episode, facts.mated_tcp_z_m, end)
+    return EpisodeMetrics(
+        file=str(episode.path), run=run, connector=facts.connector, controller=facts.controller, seed=facts.seed,
+        outcome=outcome, termination_reason=reason, outcome_source=facts.source,
+        completion_time_s=(done - start) / 1e9, mean_fz_n=time_average(stamps, fz), peak_fz_n=float(fz.max()),
+        duration_s=(end - start) / 1e9, wrench_samples=len(stamps))
+
+
+def _judge_by_height(episode: Episode, mated_z_m: float, end_ns: int) -> tuple[str, str, int]:
+    pose = episode.series.get("tcp_pose")
+    if pose is None:
+        raise EpisodeFileError(episode.path, "no tcp_pose stream: the sidecar's mated height cannot be checked")
+    mated = np.flatnonzero(pose.values[:, 2] <= mated_z_m)
+    if len(mated) == 0:
+        return "failure", "not_mated", end_ns
+    return "success", "mated_height", int(pose.stamps_ns[mated[0]])
+
+
+@dataclass(frozen=True)
+class Stat:
+    """Mean ± sample standard deviation of ``n`` values; NaN where undefined."""
+
+    mean: float
+    std: float
+    n: int
+
+    @classmethod
+    def of(cls, values: Iterable[float]) -> Stat:
+        v = np.asarray(list(values), dtype=np.float64)
+        mean = float(v.mean()) if len(v) else math.nan
+        std = float(v.std(ddof=1)) if len(v) > 1 else math.nan
+        return cls(mean, std, len(v))
+
+
+@dataclass(frozen=True)
+class GroupMetrics:
+    key: tuple[str, ...]
+    episodes: int
+    successes: int
+    unknown: int  # episodes of unknown outcome: not in S
+    completion_time_s: Stat  # successful episodes
+    mean_fz_all_n: Stat
+    mean_fz_success_n: Stat
+    peak_fz_all_n: Stat
+    peak_fz_success_n: Stat
+    terminations: dict[str, int]
+
+    @property
+    def judged(self) -> int:
+        return self.episodes - self.unknown
+
+    @property
+    def success_rate(self) -> float:
+        return self.successes / self.judged if self.judged else math.nan
+
+
+def summarize(key: tuple[str, ...], episodes: Sequence[EpisodeMetrics]) -> GroupMetrics:
+    ok = [e for e in episodes if e.success]
+    reasons = Counter(e.termination_reason for e in episodes)
+    return GroupMetrics(
+        key=key, episodes=len(episodes), successes=len(ok), unknown=sum(e.outcome == "unknown" for e in episodes),
+        completion_time_s=Stat.of(e.completion_time_s for e in ok),
+        mean_fz_all_n=Stat.of(e.mean_fz_n for e in episodes), mean_fz_success_n=Stat.of(e.mean_fz_n for e in ok),
+        peak_fz_all_n=Stat.of(e.peak_fz_n for e in episodes), peak_fz_success_n=Stat.of(e.peak_fz_n for e in ok),
+        terminations=dict(sorted(reasons.items())))
+
+
+def group_metrics(episodes: Sequence[EpisodeMetrics], by: Sequence[str]) -> list[GroupMetrics]:
+    """One ``GroupMetrics`` per distinct value of the ``by`` fields, sorted by key."""
+    unknown = sorted(set(by) - set(GROUP_KEYS))
+    if unknown:
+        raise ValueError(f"cannot group by '{unknown[0]}' (choose from {', '.join(GROUP_KEYS)})")
+    groups: dict[tuple[str, ...], list[EpisodeMetrics]] = {}
+    for e in episodes:
+        groups.setdefault(e.key(by), []).append(e)
+    return [summarize(key, groups[key]) for key in sorted(groups)]

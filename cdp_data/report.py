@@ -1,0 +1,542 @@
+"""The evaluation report: the paper's metric tables (Markdown, CSV, HTML), plots (PNG) and a terminal summary.
+
+Inputs are run directories of episode files (``cdp-collect`` runs, policy rollouts, real bags);
+every file that is not reported is listed with the reason (``LeftOut``), in the report and in the
+terminal. Definitions of the metrics are in ``cdp_data.metrics``.
+"""
+
+from __future__ import annotations
+
+import csv
+import html
+import json
+import math
+import re
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+from matplotlib.collections import LineCollection
+from matplotlib.figure import Figure
+from matplotlib.lines import Line2D
+from matplotlib.patches import Patch
+
+from cdp_data import paper_reference
+from cdp_data.collect import INDEX_NAME
+from cdp_data.errors import EpisodeFileError
+from cdp_data.mcap_reader import Episode, read_episode
+from cdp_data.mcap_writer import PARTIAL_SUFFIX
+from cdp_data.metrics import (
+    OUTCOMES,
+    EpisodeMetrics,
+    GroupMetrics,
+    Sidecar,
+    Stat,
+    episode_metrics,
+    group_metrics,
+    summarize,
+)
+from cdp_data.paper_reference import PaperRow
+from cdp_data.topics import DEFAULT_TOPIC_MAP, TopicMap
+
+REQUIRED_STREAMS = ("wrench",)  # the metrics need only the wrench; a bag without a camera still reports
+PHASE_COLORS = {"approach": "#4c78a8", "alignment": "#f58518", "insertion": "#54a24b"}
+UNLABELLED = "unlabelled"
+_OTHER_COLORS = ("#b279a2", "#e45756", "#72b7b2", "#9d755d", "#eeca3b")
+_OUTCOME_MARKERS = {"success": ("o", "C2"), "failure": ("x", "C3"), "unknown": ("s", "C7")}
+_PLOT_POINTS = 3000  # per episode trace: a PNG a thousand pixels wide shows no more
+METRIC_COLUMNS = ("S (succ/eps)", "T̄s [s]", "F̄z (all) [N]", "F̄z (success) [N]", "Fz^max (all) [N]",
+                  "Fz^max (success) [N]")
+
+
+@dataclass(frozen=True)
+class RunInput:
+    label: str
+    path: Path
+
+
+@dataclass(frozen=True)
+class LeftOut:
+    what: str  # a file or a run directory
+    why: str
+
+    def line(self) -> str:
+        return f"left out {self.what}: {self.why}"
+
+
+@dataclass
+class FzTrace:
+    t_s: np.ndarray  # from the first wrench stamp
+    fz_n: np.ndarray
+    phases: list[str] | None  # the phase in effect at each sample, None when the episode has no labels
+
+
+@dataclass
+class EpisodeRecord:
+    metrics: EpisodeMetrics
+    trace: FzTrace
+    rrd: Path | None = None
+
+
+@dataclass(frozen=True)
+class ReportOptions:
+    group_by: tuple[str, ...] = ("connector", "controller")
+    compare: bool = False
+    paper_reference: bool = False
+    seed: int = 0  # for the jitter of points in distribution plots, so a report is reproducible
+
+
+@dataclass
+class ReportFiles:
+    markdown: Path
+    html: Path
+    csvs: list[Path] = field(default_factory=list)
+    plots: list[Path] = field(default_factory=list)
+
+
+# ----------------------------------------------------------------------------- gathering episodes
+
+
+def find_episodes(run: RunInput) -> tuple[list[Path], list[LeftOut]]:
+    """The finished episode files of a run directory, and what in it cannot be reported."""
+    if not run.path.is_dir():
+        return [], [LeftOut(str(run.path), "not a directory")]
+    files = sorted(run.path.glob("*.mcap"))
+    left = [LeftOut(str(p), "unfinished recording (.partial: the recorder was interrupted)")
+            for p in sorted(run.path.glob(f"*.mcap{PARTIAL_SUFFIX}"))]
+    left += [LeftOut(str(run.path / name), f"listed in {INDEX_NAME} but the file is missing")
+             for name in _indexed_files(run.path) if not (run.path / name).exists()]
+    if not files:
+        left.append(LeftOut(str(run.path), "no finished episode files (*.mcap) in the run directory"))
+    return files, left
+
+
+def _indexed_files(run_dir: Path) -> list[str]:
+    try:
+        return sorted(r["file"] for r in json.loads((run_dir / INDEX_NAME).read_text())["episodes"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return []
+
+
+def episode_phases(episode: Episode, times_ns: np.ndarray) -> list[str] | None:
+    """The phase in effect at each of ``times_ns`` (the latest label at or before it; the first label
+    before any), or None when the episode carries no phase labels. Sim demos label their phases; a
+    segmentation stage will supply labels for rollouts and real bags through the same ``phase`` stream."""
+    labels = episode.labels.get("phase")
+    if labels is None or not labels.values:
+        return None
+    index = np.clip(np.searchsorted(labels.stamps_ns, times_ns, side="right") - 1, 0, len(labels.values) - 1)
+    return [labels.values[i] for i in index]
+
+
+def fz_trace(episode: Episode) -> FzTrace:
+    wrench = episode.series["wrench"]
+    stride = max(1, math.ceil(len(wrench.stamps_ns) / _PLOT_POINTS))
+    stamps = wrench.stamps_ns[::stride]
+    return FzTrace((stamps - wrench.stamps_ns[0]) / 1e9, wrench.values[::stride, 2].copy(),
+                   episode_phases(episode, stamps))
+
+
+def load_episode(path: Path, run: str, sidecar: Sidecar,
+                 topic_map: TopicMap = DEFAULT_TOPIC_MAP) -> tuple[Episode, EpisodeRecord]:
+    """Read one episode and compute its metrics; ``EpisodeFileError`` says why it cannot be reported."""
+    episode = read_episode(path, topic_map, required=REQUIRED_STREAMS)
+    if episode.recovery:
+        raise EpisodeFileError(path, f"{episode.recovery}; an episode cut short would bias the metrics")
+    return episode, EpisodeRecord(episode_metrics(episode, run, sidecar.for_file(path.name)), fz_trace(episode))
+
+
+# ----------------------------------------------------------------------------- tables
+
+
+@dataclass
+class Table:
+    title: str
+    header: list[str]
+    rows: list[list[str]]
+    note: str = ""
+
+    def to_markdown(self) -> str:
+        lines = [f"### {self.title}", "", "| " + " | ".join(self.header) + " |",
+                 "|" + "|".join("---" for _ in self.header) + "|"]
+        lines += ["| " + " | ".join(c.replace("|", "\\|") for c in row) + " |" for row in self.rows]
+        return "\n".join(lines + ([""] + [self.note] if self.note else []) + [""])
+
+    def to_html(self) -> str:
+        head = "".join(f"<th>{html.escape(h)}</th>" for h in self.header)
+        body = "".join("<tr>" + "".join(f"<td>{html.escape(c)}</td>" for c in row) + "</tr>" for row in self.rows)
+        note = f"<p class='note'>{html.escape(self.note)}</p>" if self.note else ""
+        return f"<h3>{html.escape(self.title)}</h3><table><tr>{head}</tr>{body}</table>{note}"
+
+    def to_text(self, max_rows: int | None = None) -> str:
+        rows = self.rows if max_rows is None else self.rows[:max_rows]
+        widths = [max(len(r[i]) for r in [self.header, *rows]) for i in range(len(self.header))]
+        lines = ["  ".join(c.ljust(w) for c, w in zip(r, widths, strict=True)).rstrip() for r in [self.header, *rows]]
+        lines.insert(1, "-" * len(lines[0]))
+        if max_rows is not None and len(self.rows) > max_rows:
+            lines.append(f"... {len(self.rows) - max_rows} more rows in report.md")
+        return "\n".join(lines)
+
+
+def format_stat(stat: Stat, digits: int) -> str:
+    if stat.n == 0:
+        return "–"
+    if math.isnan(stat.std):
+        return f"{stat.mean:.{digits}f}"
+    return f"{stat.mean:.{digits}f} ± {stat.std:.{digits}f}"
+
+
+def format_rate(g: GroupMetrics) -> str:
+    if not g.judged:
+        return f"– (0/0, {g.unknown} unknown)"
+    unknown = f", {g.unknown} unknown" if g.unknown else ""
+    return f"{g.success_rate:.3f} ({g.successes}/{g.judged}{unknown})"
+
+
+def metric_cells(g: GroupMetrics) -> list[str]:
+    return [format_rate(g), format_stat(g.completion_time_s, 2), format_stat(g.mean_fz_all_n, 3),
+            format_stat(g.mean_fz_success_n, 3), format_stat(g.peak_fz_all_n, 3), format_stat(g.peak_fz_success_n, 3)]
+
+
+def format_terminations(g: GroupMetrics) -> str:
+    return ", ".join(f"{reason} {n}" for reason, n in g.terminations.items())
+
+
+def group_table(groups: Sequence[GroupMetrics], overall: GroupMetrics, by: Sequence[str]) -> Table:
+    """The paper's Table I/II layout, one row per group and an overall row."""
+    rows = [[*g.key, *metric_cells(g), format_terminations(g)] for g in groups]
+    rows.append(["overall", *[""] * (len(by) - 1), *metric_cells(overall), format_terminations(overall)])
+    return Table(f"Results by {' × '.join(by)}", [*by, *METRIC_COLUMNS, "terminations"], rows,
+                 "Mean ± sample std over episodes; T̄s and the (success) columns over successful episodes only.")
+
+
+def _paper_value(row: PaperRow, metric: str) -> str:
+    value = getattr(row, metric)  # shown as printed in the paper, at its precision
+    if value is None:
+        return "–"
+    std = row.std.get(metric)
+    return f"{value}" if std is None else f"{value} ± {std}"
+
+
+def paper_cells(row: PaperRow) -> list[str]:
+    return [_paper_value(row, m) for m in paper_reference.METRICS]
+
+
+def paper_rows_for(connectors: Sequence[str]) -> list[PaperRow]:
+    """The paper's rows for these connectors, and its overall rows when any connector is in-domain."""
+    rows = [r for c in connectors for r in paper_reference.rows_for(c)]
+    if any(c in paper_reference.IN_DOMAIN for c in connectors):
+        rows += paper_reference.rows_for(None)
+    return rows
+
+
+def paper_table(connectors: Sequence[str]) -> Table:
+    rows = [[r.label, r.connector or "in-domain, overall", *paper_cells(r)] for r in paper_rows_for(connectors)]
+    return Table("The paper's results for these connectors (reference)", ["source", "connector", *METRIC_COLUMNS],
+                 rows, "Real-robot numbers from the paper (50 episodes per connector); see cdp_data.paper_reference.")
+
+
+def comparison_groups(records: Sequence[EpisodeRecord], runs: Sequence[RunInput]) -> list[GroupMetrics]:
+    """Groups keyed (connector, run): per run in the runs' order, its connectors, then all of them together."""
+    metrics = [r.metrics for r in records]
+    order = {run.label: i for i, run in enumerate(runs)}
+    overall = [summarize(("all connectors", run.label), [m for m in metrics if m.run == run.label])
+               for run in runs if any(m.run == run.label for m in metrics)]
+    return sorted(group_metrics(metrics, ("connector", "run")) + overall,
+                  key=lambda g: (order.get(g.key[1], 0), g.key[0] == "all connectors", g.key[0]))
+
+
+def comparison_tables(groups: Sequence[GroupMetrics], runs: Sequence[RunInput], with_paper: bool) -> list[Table]:
+    """Runs side by side: the ablation layout (a block of connectors per run), and S per connector × run."""
+    rows = [[g.key[1], g.key[0], *metric_cells(g), format_terminations(g)] for g in groups]
+    connectors = sorted({g.key[0] for g in groups} - {"all connectors"})
+    paper = paper_rows_for(connectors) if with_paper else []
+    rows += [[r.label, r.connector or "in-domain, overall", *paper_cells(r), ""] for r in paper]
+    note = "The paper's overall rows (Table II) are over its three in-domain connectors only." if paper else ""
+    blocks = Table("Runs compared (ablation layout)", ["run", "connector", *METRIC_COLUMNS, "terminations"], rows,
+                   note)
+    labels = [run.label for run in runs if any(g.key[1] == run.label for g in groups)]
+    methods = list(dict.fromkeys(r.label for r in paper))
+    matrix = []
+    for connector in [*connectors, "all connectors"]:
+        cells = {g.key[1]: format_rate(g) for g in groups if g.key[0] == connector}
+        refs = {r.label: f"{r.success_rate:.3f}" for r in paper
+                if r.connector == connector or (r.connector is None and connector == "all connectors")}
+        matrix.append([connector, *[cells.get(label, "–") for label in labels], *[refs.get(m, "") for m in methods]])
+    side = Table("Success rate S per connector and run", ["connector", *labels, *methods], matrix, note)
+    return [blocks, side]
+
+
+def episode_table(records: Sequence[EpisodeRecord], out: Path) -> Table:
+    rows = []
+    for r in records:
+        m = r.metrics
+        rrd = str(r.rrd.relative_to(out)) if r.rrd else ""
+        rows.append([m.run, Path(m.file).name, m.connector, m.controller, m.outcome, m.termination_reason,
+                     f"{m.completion_time_s:.3f}", f"{m.mean_fz_n:.3f}", f"{m.peak_fz_n:.3f}", m.outcome_source, rrd])
+    return Table("Episodes", ["run", "file", "connector", "controller", "outcome", "termination", "T [s]",
+                              "F̄z [N]", "Fz^max [N]", "outcome from", "rerun"], rows)
+
+
+def _group_csv_row(g: GroupMetrics, by: Sequence[str], key: Sequence[str] | None = None) -> dict:
+    row = dict(zip(by, g.key if key is None else key, strict=True))
+    row.update(episodes=g.episodes, successes=g.successes, unknown=g.unknown, success_rate=g.success_rate)
+    for name in ("completion_time_s", "mean_fz_all_n", "mean_fz_success_n", "peak_fz_all_n", "peak_fz_success_n"):
+        stat: Stat = getattr(g, name)
+        row.update({f"{name}_mean": stat.mean, f"{name}_std": stat.std, f"{name}_n": stat.n})
+    row["terminations"] = ";".join(f"{k}:{v}" for k, v in g.terminations.items())
+    return row
+
+
+def write_csv(path: Path, rows: Sequence[dict]) -> Path:
+    with path.open("w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(rows[0]) if rows else [])
+        writer.writeheader()
+        writer.writerows(rows)
+    return path
+
+
+# ----------------------------------------------------------------------------- plots
+
+
+def _phase_color(phase: str, known: dict[str, str]) -> str:
+    if phase not in known:
+        known[phase] = _OTHER_COLORS[(len(known) - len(PHASE_COLORS)) % len(_OTHER_COLORS)]
+    return known[phase]
+
+
+def plot_fz_traces(records: Sequence[EpisodeRecord], title: str, path: Path) -> Path:
+    """Fz over time of each episode, coloured by phase; failed episodes dashed."""
+    fig = Figure(figsize=(9, 4), dpi=110)
+    ax = fig.add_subplot()
+    colors = dict(PHASE_COLORS)
+    segments: dict[tuple[str, bool], list[np.ndarray]] = {}
+    for r in records:
+        t = r.trace
+        points = np.column_stack([t.t_s, t.fz_n])
+        if len(points) < 2:
+            continue
+        phases = np.array(t.phases if t.phases is not None else [UNLABELLED] * len(points))
+        pairs = np.stack([points[:-1], points[1:]], axis=1)
+        for phase in dict.fromkeys(phases[:-1]):
+            segments.setdefault((str(phase), r.metrics.success), []).append(pairs[phases[:-1] == phase])
+    for (phase, success), parts in segments.items():
+        color = "#7f7f7f" if phase == UNLABELLED else _phase_color(phase, colors)
+        ax.add_collection(LineCollection(np.concatenate(parts), colors=color, linewidths=0.8,
+                                         linestyles="solid" if success else "dashed", alpha=0.8))
+    ax.autoscale()
+    ax.set_xlabel("time since episode start [s]")
+    ax.set_ylabel("Fz [N]  (+ = plug pushed up)")
+    ax.set_title(f"{title} — {len(records)} episodes")
+    shown = dict.fromkeys(p for p, _ in segments)
+    handles = [Line2D([], [], color="#7f7f7f" if p == UNLABELLED else colors[p], label=p) for p in shown]
+    if any(not s for _, s in segments):
+        handles.append(Line2D([], [], color="black", linestyle="dashed", label="failed episode"))
+    if handles:
+        ax.legend(handles=handles, loc="upper left", fontsize=8)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path)
+    return path
+
+
+def plot_success_rates(groups: Sequence[GroupMetrics], path: Path, paper: Sequence[PaperRow] = ()) -> Path:
+    """Grouped bars: the first key (connector) on x, one bar per rest of the key; paper rows hatched."""
+    xs = list(dict.fromkeys(g.key[0] for g in groups))
+    series = list(dict.fromkeys(" / ".join(g.key[1:]) or "all" for g in groups))
+    methods = list(dict.fromkeys(r.label for r in paper if r.connector in xs))
+    n = len(series) + len(methods)
+    width = 0.8 / max(n, 1)
+    fig = Figure(figsize=(max(6.0, 1.2 * len(xs) * max(n, 1) * 0.6 + 2), 4), dpi=110)
+    ax = fig.add_subplot()
+    cmap = [f"C{i % 10}" for i in range(n)]
+    for j, name in enumerate(series):
+        for g in groups:
+            if (" / ".join(g.key[1:]) or "all") != name or not g.judged:
+                continue
+            x = xs.index(g.key[0]) - 0.4 + width * (j + 0.5)
+            ax.bar(x, g.success_rate, width, color=cmap[j])
+            ax.text(x, g.success_rate + 0.01, f"{g.successes}/{g.judged}", ha="center", va="bottom", fontsize=7)
+    for k, label in enumerate(methods):
+        for r in paper:
+            if r.label == label and r.connector in xs:
+                x = xs.index(r.connector) - 0.4 + width * (len(series) + k + 0.5)
+                ax.bar(x, r.success_rate, width, color="white", edgecolor=cmap[len(series) + k], hatch="//")
+    ax.set_xticks(range(len(xs)), xs, rotation=15, ha="right", fontsize=8)
+    ax.set_ylim(0, 1.12)
+    ax.set_ylabel("success rate S")
+    handles = [Patch(color=cmap[j], label=s) for j, s in enumerate(series)]
+    handles += [Patch(facecolor="white", edgecolor=cmap[len(series) + k], hatch="//", label=m)
+                for k, m in enumerate(methods)]
+    ax.legend(handles=handles, fontsize=7, loc="upper left", bbox_to_anchor=(1.0, 1.0))
+    ax.grid(axis="y", alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path)
+    return path
+
+
+def plot_peak_distribution(records: Sequence[EpisodeRecord], by: Sequence[str], path: Path, seed: int) -> Path:
+    """Fz^max per episode, a box per group with the episodes as points (o success, x failure, ▪ unknown)."""
+    keys = sorted({r.metrics.key(by) for r in records})
+    rng = np.random.default_rng(seed)
+    fig = Figure(figsize=(max(6.0, 0.9 * len(keys) + 2), 4.5), dpi=110)
+    ax = fig.add_subplot()
+    data = [[r.metrics.peak_fz_n for r in records if r.metrics.key(by) == k] for k in keys]
+    ax.boxplot(data, positions=range(len(keys)), widths=0.5, showfliers=False)
+    for i, k in enumerate(keys):
+        members = [r.metrics for r in records if r.metrics.key(by) == k]
+        jitter = rng.uniform(-0.15, 0.15, len(members))
+        for m, dx in zip(members, jitter, strict=True):
+            marker, color = _OUTCOME_MARKERS[m.outcome]
+            ax.plot(i + dx, m.peak_fz_n, marker, color=color, ms=4, alpha=0.7)
+    ax.set_xticks(range(len(keys)), [" / ".join(k) for k in keys], rotation=20, ha="right", fontsize=8)
+    ax.set_ylabel("Fz^max [N]")
+    ax.set_title("peak vertical force per episode")
+    shown = dict.fromkeys(r.metrics.outcome for r in records)
+    ax.legend(handles=[Line2D([], [], marker=_OUTCOME_MARKERS[o][0], ls="", color=_OUTCOME_MARKERS[o][1], label=o)
+                       for o in OUTCOMES if o in shown], fontsize=8)
+    ax.grid(axis="y", alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path)
+    return path
+
+
+def _slug(key: Sequence[str]) -> str:
+    return re.sub(r"[^A-Za-z0-9_.-]+", "_", "__".join(key)).strip("_") or "all"
+
+
+# ----------------------------------------------------------------------------- the report
+
+
+@dataclass
+class ReportContent:
+    """Everything the report shows, computed once for the files and the terminal summary."""
+
+    runs: list[RunInput]
+    records: list[EpisodeRecord]
+    left_out: list[LeftOut]
+    options: ReportOptions
+    groups: list[GroupMetrics]
+    overall: GroupMetrics
+    comparison: list[GroupMetrics]  # keyed (connector, run); empty unless comparing
+    tables: list[Table]
+
+
+def build_content(runs: Sequence[RunInput], records: Sequence[EpisodeRecord], left_out: Sequence[LeftOut],
+                  options: ReportOptions) -> ReportContent:
+    metrics = [r.metrics for r in records]
+    groups = group_metrics(metrics, options.group_by)
+    overall = summarize(("overall",), metrics)
+    tables = [group_table(groups, overall, options.group_by)]
+    comparison = comparison_groups(records, runs) if options.compare else []
+    if options.compare:
+        tables += comparison_tables(comparison, runs, options.paper_reference)
+    elif options.paper_reference:
+        tables.append(paper_table(sorted({m.connector for m in metrics})))
+    return ReportContent(list(runs), list(records), list(left_out), options, groups, overall, comparison, tables)
+
+
+def write_report(content: ReportContent, out: Path) -> ReportFiles:
+    """Write report.md, report.html, the CSVs, the plots (under ``plots/``) and report_options.json into ``out``."""
+    out.mkdir(parents=True, exist_ok=True)
+    plots_dir = out / "plots"
+    plots_dir.mkdir(exist_ok=True)
+    opts = content.options
+    files = ReportFiles(out / "report.md", out / "report.html")
+    files.csvs.append(write_csv(out / "groups.csv", [_group_csv_row(g, opts.group_by) for g in content.groups]
+                                + [_group_csv_row(content.overall, opts.group_by,
+                                                  ["overall"] + ["all"] * (len(opts.group_by) - 1))]))
+    files.csvs.append(write_csv(out / "episodes.csv", [vars(r.metrics) | {"rrd": str(r.rrd or "")}
+                                                       for r in content.records]))
+    if opts.compare:
+        files.csvs.append(write_csv(out / "comparison.csv", [_group_csv_row(g, ("connector", "run"))
+                                                             for g in content.comparison]))
+    record = {"runs": [{"label": r.label, "path": str(r.path)} for r in content.runs], **asdict(opts)}
+    (out / "report_options.json").write_text(json.dumps(record, indent=1) + "\n")  # the record of this report
+    files.plots += _write_plots(content, plots_dir)
+    episodes = episode_table(content.records, out)
+    files.markdown.write_text(_markdown(content, episodes, files, out))
+    files.html.write_text(_html(content, episodes, files, out))
+    return files
+
+
+def _write_plots(content: ReportContent, plots_dir: Path) -> list[Path]:
+    opts = content.options
+    by = ("connector", "run") if opts.compare else opts.group_by
+    groups = [g for g in content.comparison if g.key[0] != "all connectors"] if opts.compare else content.groups
+    paper = paper_rows_for(sorted({g.key[0] for g in groups})) if opts.paper_reference else []
+    plots = [plot_success_rates(groups, plots_dir / "success_rate.png", paper),
+             plot_peak_distribution(content.records, by, plots_dir / "fz_max.png", opts.seed)]
+    for key in sorted({r.metrics.key(by) for r in content.records}):
+        members = [r for r in content.records if r.metrics.key(by) == key]
+        plots.append(plot_fz_traces(members, " / ".join(key), plots_dir / f"fz_{_slug(key)}.png"))
+    return plots
+
+
+def _inputs_lines(content: ReportContent) -> list[str]:
+    counts = {run.label: sum(r.metrics.run == run.label for r in content.records) for run in content.runs}
+    return [f"{run.label}: {run.path} ({counts[run.label]} episodes reported)" for run in content.runs]
+
+
+def _markdown(content: ReportContent, episodes: Table, files: ReportFiles, out: Path) -> str:
+    parts = ["# Evaluation report", "", "Runs:", "", *[f"- {line}" for line in _inputs_lines(content)], "",
+             f"{len(content.records)} episodes reported, {len(content.left_out)} left out.", ""]
+    parts += ["## Left out", ""] + ([f"- {item.line()}" for item in content.left_out] or ["- nothing"]) + [""]
+    parts += ["## Metrics", ""] + [t.to_markdown() for t in content.tables]
+    parts += ["## Plots", ""] + [f"![{p.stem}]({p.relative_to(out)})" for p in files.plots] + [""]
+    parts += ["## Definitions", "", DEFINITIONS, "", episodes.to_markdown()]
+    return "\n".join(parts)
+
+
+DEFINITIONS = ("Fz is the recorded wrench z force, tared at episode start, + when the plug is pushed up. "
+               "Window: the whole episode, first to last wrench stamp. F̄z: trapezoid integral of Fz over time "
+               "divided by the duration. Fz^max: largest Fz sample. T̄s: first wrench stamp to success, over "
+               "successful episodes. S = N_succ / N_eps over episodes of known outcome. Outcome from the "
+               "episode's metadata, else the run's episodes.toml (outcome or mated height), else unknown. "
+               "See cdp_data/metrics.py.")
+
+_CSS = ("body{font-family:sans-serif;margin:2em;max-width:1400px}table{border-collapse:collapse;margin:0.5em 0}"
+        "td,th{border:1px solid #ccc;padding:2px 8px;font-size:13px;text-align:right}"
+        "td:first-child,th:first-child{text-align:left}.note{color:#555;font-size:12px}"
+        "img{max-width:100%;border:1px solid #eee;margin:4px}.left li{color:#a33}")
+
+
+def _html(content: ReportContent, episodes: Table, files: ReportFiles, out: Path) -> str:
+    esc = html.escape
+    left = "".join(f"<li>{esc(item.line())}</li>" for item in content.left_out) or "<li>nothing</li>"
+    plots = "".join(f"<figure><img src='{esc(p.relative_to(out).as_posix())}' alt='{esc(p.stem)}'></figure>"
+                    for p in files.plots)
+    inputs = "".join(f"<li>{esc(line)}</li>" for line in _inputs_lines(content))
+    return ("<!DOCTYPE html><html><head><meta charset='utf-8'><title>contactdp evaluation report</title>"
+            f"<style>{_CSS}</style></head><body><h1>Evaluation report</h1><ul>{inputs}</ul>"
+            f"<p>{len(content.records)} episodes reported, {len(content.left_out)} left out.</p>"
+            f"<h2>Left out</h2><ul class='left'>{left}</ul>"
+            f"<h2>Metrics</h2>{''.join(t.to_html() for t in content.tables)}"
+            f"<h2>Plots</h2>{plots}<h2>Definitions</h2><p>{esc(DEFINITIONS)}</p>{episodes.to_html()}"
+            "</body></html>\n")
+
+
+def terminal_summary(content: ReportContent, files: ReportFiles | None = None, max_rows: int = 12,
+                     max_left_out: int = 6) -> str:
+    """One screen: the main table (trimmed), termination reasons, what was left out, where the files are."""
+    runs = len(content.runs)
+    lines = [f"{len(content.records)} episodes from {runs} run{'s' * (runs != 1)}, {len(content.left_out)} left out"]
+    main = content.tables[0]
+    k = len(content.options.group_by)
+    keep = [*range(k), k, k + 1, k + 2, k + 4, k + 6]  # keys, S, T̄s, F̄z (all), Fz^max (all), terminations
+    compact = Table(main.title, [main.header[i] for i in keep], [[row[i] for i in keep] for row in main.rows])
+    lines.append(compact.to_text(max_rows=max_rows + 1))
+    if content.options.compare:
+        side = content.tables[2]
+        runs_only = 1 + sum(not h.startswith("paper ") for h in side.header[1:])
+        lines.append(Table(side.title, side.header[:runs_only], [r[:runs_only] for r in side.rows]).to_text()
+                     + ("\n(the paper's reference columns are in report.md)" if runs_only < len(side.header) else ""))
+    for item in content.left_out[:max_left_out]:
+        lines.append(item.line())
+    if len(content.left_out) > max_left_out:
+        lines.append(f"... {len(content.left_out) - max_left_out} more left out, listed in report.md")
+    if files is not None:
+        lines.append(f"report: {files.html}  ({files.markdown.name}, {', '.join(p.name for p in files.csvs)}, "
+                     f"{len(files.plots)} plots)")
+    return "\n".join(lines)
