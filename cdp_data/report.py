@@ -38,9 +38,11 @@ from cdp_data.metrics import (
     summarize,
 )
 from cdp_data.paper_reference import PaperRow
+from cdp_data.segment import UnsegmentableEpisode, segment_episode
 from cdp_data.topics import DEFAULT_TOPIC_MAP, TopicMap
 
 REQUIRED_STREAMS = ("wrench",)  # the metrics need only the wrench; a bag without a camera still reports
+PHASE_RATE_HZ = 10.0  # segmentation steps for colouring traces by phase
 PHASE_COLORS = {"approach": "#4c78a8", "alignment": "#f58518", "insertion": "#54a24b"}
 UNLABELLED = "unlabelled"
 _OTHER_COLORS = ("#b279a2", "#e45756", "#72b7b2", "#9d755d", "#eeca3b")
@@ -120,14 +122,15 @@ def _indexed_files(run_dir: Path) -> list[str]:
 
 
 def episode_phases(episode: Episode, times_ns: np.ndarray) -> list[str] | None:
-    """The phase in effect at each of ``times_ns`` (the latest label at or before it; the first label
-    before any), or None when the episode carries no phase labels. Sim demos label their phases; a
-    segmentation stage will supply labels for rollouts and real bags through the same ``phase`` stream."""
-    labels = episode.labels.get("phase")
-    if labels is None or not labels.values:
+    """The phase in effect at each of ``times_ns``, segmented from the episode's force and position
+    streams (as ``cdp-segment`` does, so demos, rollouts and real bags are coloured alike); None when
+    the episode cannot be segmented (it never touched the socket)."""
+    try:
+        seg = segment_episode(episode, PHASE_RATE_HZ)
+    except (UnsegmentableEpisode, KeyError):  # KeyError: a bag without TCP poses
         return None
-    index = np.clip(np.searchsorted(labels.stamps_ns, times_ns, side="right") - 1, 0, len(labels.values) - 1)
-    return [labels.values[i] for i in index]
+    index = np.clip(np.searchsorted(seg.times_ns, times_ns, side="right") - 1, 0, len(seg.phases) - 1)
+    return [seg.phases[i] for i in index]
 
 
 def fz_trace(episode: Episode) -> FzTrace:

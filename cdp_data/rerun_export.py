@@ -38,6 +38,7 @@ import rerun.blueprint as rrb
 
 from cdp_data.mcap_reader import Episode, ImageSeries
 from cdp_data.metrics import EpisodeMetrics
+from cdp_data.segment import UnsegmentableEpisode, segment_episode
 
 TIMELINE = "sensor_time"
 APPLICATION_ID = "contactdp"
@@ -145,11 +146,14 @@ def _log_series(rec: rr.RecordingStream, episode: Episode) -> None:
 
 
 def _log_phase(rec: rr.RecordingStream, episode: Episode) -> None:
-    labels = episode.labels.get("phase")
-    if labels is None:
+    """Phases as segmented from force and position (as cdp-segment labels them), so rollouts and
+    real bags get them too; an episode that never touched the socket has none."""
+    try:
+        seg = segment_episode(episode, 10.0)
+    except (UnsegmentableEpisode, KeyError):
         return
     previous = None
-    for stamp, phase in zip(labels.stamps_ns, labels.values, strict=True):
+    for stamp, phase in zip(seg.times_ns, seg.phases, strict=True):
         if phase == previous:
             continue
         _set_time(rec, stamp)

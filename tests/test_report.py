@@ -134,12 +134,12 @@ def test_sidecar_file_applies_defaults_and_per_file_overrides(tmp_path):
     assert result.exit_code == 2 and "unknown key 'colour'" in result.stderr and "Traceback" not in result.output
 
 
-def test_episode_phases_hold_the_latest_label_and_are_none_without_labels(tmp_path):
-    path = write_episode(tmp_path / "p.mcap", [0.0, 0.5, 1.0, 1.5, 2.0], [0.0] * 5, frames=3,
-                         phases=["approach", "alignment"])
-    episode = read_episode(path)
-    times = episode.series["wrench"].stamps_ns
-    assert episode_phases(episode, times) == ["approach", "approach", "alignment", "alignment", "alignment"]
+def test_episode_phases_are_segmented_from_force_and_none_without_contact(tmp_path):
+    times = np.arange(0, 2.0, 0.01)
+    fz = np.where((times >= 1.0) & (times < 1.5), 2.0, 0.05)
+    episode = read_episode(write_episode(tmp_path / "p.mcap", times, fz, frames=3, outcome=None))
+    phases = episode_phases(episode, np.array([stamp(0.5), stamp(1.25), stamp(1.8)]))
+    assert phases == ["approach", "alignment", "insertion"]
     plain = read_episode(write_episode(tmp_path / "q.mcap", [0.0, 1.0], [0.0, 0.0]), required=("wrench",))
     assert episode_phases(plain, plain.series["wrench"].stamps_ns) is None
 
@@ -151,7 +151,8 @@ def test_rrd_holds_the_episodes_entities_frames_and_phase_labels(tmp_path):
 
     phases = ["approach", "approach", "alignment", "insertion", "insertion"]
     times = np.round(np.arange(0.0, 2.0005, 0.002), 3)
-    path = write_episode(tmp_path / "e.mcap", times, np.sin(times), frames=6, phases=phases)
+    fz = np.where((times >= 0.8) & (times < 1.2), 2.0, 0.05)  # contact from 0.8 s, release at 1.2 s
+    path = write_episode(tmp_path / "e.mcap", times, fz, frames=6, phases=phases)
     episode, record = load_episode(path, "run", Sidecar())
     rrd = export_episode(episode, tmp_path / "e.rrd", record.metrics)
     reader = RrdReader(rrd)
@@ -172,10 +173,10 @@ def test_rrd_holds_the_episodes_entities_frames_and_phase_labels(tmp_path):
     for entity in ("wrench/force/x", "wrench/force/z", "wrench/torque/y", "world/tcp"):
         assert rows[f"/{entity}"] == len(times), entity
     assert rows["/world/target"] == 6 and rows["/action/dz"] == 5
-    labels = episode.labels["phase"]
-    assert states == [("approach", int(labels.stamps_ns[0])), ("alignment", int(labels.stamps_ns[2])),
-                      ("insertion", int(labels.stamps_ns[3]))]
-    assert rows["/events"] == 4  # three phase changes and the outcome
+    # Segmented at 10 Hz on the median Fz of the last 3 samples: each switch shows at the next step.
+    assert states == [("approach", stamp(0.0)), ("alignment", stamp(0.9)), ("insertion", stamp(1.3)),
+                      ("success", stamp(2.0))]
+    assert rows["/events"] == 5  # four phase changes and the outcome
     assert "**outcome**: success" in static["/outcome"]["TextDocument:text"][0][0]
     assert {"/world/tcp_path", "/world/target_path"} <= set(static)
     views = set()
