@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import sys
 from collections import Counter
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import click
@@ -63,13 +64,35 @@ def main(runs: tuple[Path, ...], out: Path, topic_map: Path | None, rate_hz: flo
             writer = ShardWriter(out, rate_hz, image_features)
         except ValueError as err:
             _fail(str(err))
-    skipped: list[tuple[str, str]] = []
-    checks, phase_rows, already = [], Counter(), 0
-    with click.progressbar(files, label="episodes", show_eta=True, show_pos=True) as bar:
+    summary = segment_into(writer, files, mapping, rate_hz, cfg, check, progress=True)
+    click.echo(f"{summary.added} episodes added ({sum(summary.phase_rows.values())} rows at {rate_hz:g} Hz) -> {out}"
+               + (f"; {summary.already} already in the dataset" if summary.already else ""))
+    click.echo("phases: " + (", ".join(f"{p} {n}" for p, n in summary.phase_rows.most_common()) or "none"))
+    for name, reason in summary.skipped:
+        click.echo(f"skipped {name}: {reason}")
+    if check:
+        _print_check(summary.checks)
+
+
+@dataclass
+class SegmentSummary:
+    added: int = 0
+    already: int = 0
+    skipped: list[tuple[str, str]] = field(default_factory=list)
+    checks: list = field(default_factory=list)
+    phase_rows: Counter = field(default_factory=Counter)
+
+
+def segment_into(writer, files: list[Path], mapping=DEFAULT_TOPIC_MAP, rate_hz: float = 10.0,
+                 cfg: SegmentConfig | None = None, check: bool = False, progress: bool = False) -> SegmentSummary:
+    """Segment ``files`` and add them to ``writer`` (shards or LeRobot), then commit it once."""
+    cfg = cfg or SegmentConfig()
+    summary = SegmentSummary()
+    with click.progressbar(files, label="episodes", show_eta=True, show_pos=True, hidden=not progress) as bar:
         for path in bar:
             source = str(path.resolve())
             if writer.has_source(source):
-                already += 1
+                summary.already += 1
                 continue
             try:
                 episode = read_episode(path, mapping)
@@ -78,26 +101,20 @@ def main(runs: tuple[Path, ...], out: Path, topic_map: Path | None, rate_hz: flo
                     raise UnsegmentableEpisode(f"missing topic {mapping.topic(missing[0])} ({missing[0]})")
                 seg = segment_episode(episode, rate_hz, cfg)
             except EpisodeFileError as err:
-                skipped.append((path.name, err.problem))
+                summary.skipped.append((path.name, err.problem))
                 continue
             except UnsegmentableEpisode as err:
-                skipped.append((path.name, str(err)))
+                summary.skipped.append((path.name, str(err)))
                 continue
             if episode.recovery:
-                skipped.append((path.name, f"{episode.recovery} (kept the recovered part)"))
+                summary.skipped.append((path.name, f"{episode.recovery} (kept the recovered part)"))
             if check and (result := check_against_demonstrator(episode, seg)):
-                checks.append(result)
+                summary.checks.append(result)
             writer.add(episode, seg, source)
-            phase_rows.update(seg.phases)
+            summary.added += 1
+            summary.phase_rows.update(seg.phases)
     writer.commit()
-    added = sum(phase_rows.values())
-    click.echo(f"{len(files) - len(skipped) - already} episodes added ({added} rows at {rate_hz:g} Hz) -> {out}"
-               + (f"; {already} already in the dataset" if already else ""))
-    click.echo("phases: " + (", ".join(f"{p} {n}" for p, n in phase_rows.most_common()) or "none"))
-    for name, reason in skipped:
-        click.echo(f"skipped {name}: {reason}")
-    if check:
-        _print_check(checks)
+    return summary
 
 
 def _print_check(checks) -> None:
