@@ -35,6 +35,7 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
+from _table import format_table
 from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
 
@@ -196,11 +197,7 @@ def table(f: dict) -> str:
         ("read: read_episode vs raw + decode", f"{f['ours_over_raw_decode']:.3f}", "x speed",
          f"{f['ours_over_raw_decode']:.3f}x raw+decode"),
     ]
-    header = ("figure", "value", "unit", "ratio")
-    widths = [max(len(r[i]) for r in [*rows, header]) for i in range(4)]
-    lines = [f"{header[0]:<{widths[0]}}  {header[1]:>{widths[1]}}  {header[2]:<{widths[2]}}  {header[3]:>{widths[3]}}"]
-    lines.append("-" * len(lines[0]))
-    lines += [f"{a:<{widths[0]}}  {b:>{widths[1]}}  {c:<{widths[2]}}  {r:>{widths[3]}}" for a, b, c, r in rows]
+    lines = format_table(rows)
     lines.append("")
     lines.append(f"{f['connector']}, seed {f['seed']}: {'success' if f['success'] else 'failure'} in "
                  f"{f['policy_steps']} policy steps, live episode wall {f['episode_wall_s']:.2f} s (sim + recording); "

@@ -31,6 +31,8 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
+from _table import format_table
+
 from cdp_data.mcap_reader import read_episode
 from cdp_data.metrics import Sidecar, episode_metrics
 from cdp_data.report import (
@@ -124,11 +126,7 @@ def table(f: dict) -> str:
         ("report files (tables, plots, HTML)", f"{1e3 * f['report_s_per_episode']:.1f}", "ms/episode", ""),
         (".rrd size over .mcap size", f"{f['rrd_bytes'] / f['mcap_bytes']:.2f}", "x", ""),
     ]
-    header = ("figure", "value", "unit", "ratio")
-    widths = [max(len(r[i]) for r in [*rows, header]) for i in range(4)]
-    lines = [f"{header[0]:<{widths[0]}}  {header[1]:>{widths[1]}}  {header[2]:<{widths[2]}}  {header[3]:>{widths[3]}}"]
-    lines.append("-" * len(lines[0]))
-    lines += [f"{a:<{widths[0]}}  {b:>{widths[1]}}  {c:<{widths[2]}}  {r:>{widths[3]}}" for a, b, c, r in rows]
+    lines = format_table(rows)
     lines.append("")
     lines.append(f"{f['episodes']} episodes ({f['episode_s']:.1f} s of sensor time, {f['wrench_samples']} wrench "
                  f"samples, {f['mcap_bytes'] / 1e6:.2f} MB of MCAP); median of {f['repeats']} repeats")

@@ -54,6 +54,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import torch
+from _table import format_table
 from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
 
@@ -300,11 +301,7 @@ def table(f: dict) -> str:
          f"{f['loader_over_imdecode_only']:.3f}x imdecode"),
         ("dataset: DataLoader first batch (start-up)", f"{1e3 * f['loader_first_batch_s']:.0f}", "ms", ""),
     ]
-    header = ("figure", "value", "unit", "ratio")
-    widths = [max(len(r[i]) for r in [*rows, header]) for i in range(4)]
-    lines = [f"{header[0]:<{widths[0]}}  {header[1]:>{widths[1]}}  {header[2]:<{widths[2]}}  {header[3]:>{widths[3]}}"]
-    lines.append("-" * len(lines[0]))
-    lines += [f"{a:<{widths[0]}}  {b:>{widths[1]}}  {c:<{widths[2]}}  {r:>{widths[3]}}" for a, b, c, r in rows]
+    lines = format_table(rows)
     lines.append("")
     lines.append(f"{', '.join(f['connectors'])}: {f['episodes']} scripted episodes from seed {f['seed']} "
                  f"(recorded in {f['record_wall_s']:.1f} s, untimed); {f['shards_episodes_added']} added as "

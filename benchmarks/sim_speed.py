@@ -25,6 +25,8 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
+from _table import format_table
+
 from cdp_sim.config import SimConfig
 from cdp_sim.demonstrator import ScriptedDemonstrator
 from cdp_sim.env import InsertionEnv
@@ -135,11 +137,7 @@ def table(f: dict) -> str:
         pct = f["episode_pct"].get(part, 100.0)
         rows.append((f"episode: {labels[part]}", f"{ms:.1f}", f"ms ({pct:4.1f} %)", ms / bare_ms))
     rows.append(("episode: bare physics (baseline)", f"{bare_ms:.1f}", "ms", 1.0))
-    header = ("figure", "value", "unit", "vs bare")
-    widths = [max(len(r[i]) for r in [*rows, header]) for i in range(3)]
-    lines = [f"{header[0]:<{widths[0]}}  {header[1]:>{widths[1]}}  {header[2]:<{widths[2]}}  {header[3]:>8}"]
-    lines.append("-" * len(lines[0]))
-    lines += [f"{a:<{widths[0]}}  {b:>{widths[1]}}  {c:<{widths[2]}}  {r:>7.2f}x" for a, b, c, r in rows]
+    lines = format_table([(a, b, c, f"{r:.2f}x") for a, b, c, r in rows], ("figure", "value", "unit", "vs bare"))
     lines.append("")
     lines.append(f"{f['connector']}, {f['episodes']} episodes from seed {f['seed']}: success rate "
                  f"{f['success_rate']:.0%}, {f['sim_s_per_episode']:.2f} sim s per episode; goal "
