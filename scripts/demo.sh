@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
-# The main job: set up, then record scripted demos on every shipped connector as MCAP files
-# (demo/run/), print their outcomes and save a picture of one episode (demo/strip.png).
+# The main job: set up, then the quick study — collect scripted demos, segment them into shards,
+# train the three policies, evaluate them closed-loop, report (runs/study_quick/results/).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup_env.sh
-.venv/bin/cdp-collect --connector all --episodes 5 --seed 0 --out demo/run --strip demo/strip.png
+.venv/bin/cdp-study --preset quick
+cat runs/study_quick/results/tables.md

@@ -1,0 +1,81 @@
+"""``cdp-train``: train the ContactDP policy (or its vision-only baseline / an ablation) on shards."""
+
+from __future__ import annotations
+
+import os
+import sys
+import time
+from pathlib import Path
+
+import click
+
+from cdp_train.checkpoint import CheckpointError
+from cdp_train.configuration import MODALITIES, PRESETS, PolicyConfigError
+from cdp_train.train import TrainConfig, TrainingError, train
+
+
+def _fail(message: str) -> None:
+    click.echo(f"cdp-train: error: {message}", err=True)
+    sys.exit(2)
+
+
+class _Progress:
+    def __init__(self) -> None:
+        self.start = time.perf_counter()
+        self.last = 0.0
+
+    def __call__(self, done: int, total: int, message: str) -> None:
+        now = time.perf_counter()
+        if now - self.last < 1.0 and done != total:
+            return
+        self.last = now
+        eta = (now - self.start) / done * (total - done)
+        click.echo(f"\r{message}: batch {done}/{total}  ETA {eta:6.0f} s", nl=done == total, err=True)
+
+
+@click.command()
+@click.option("--dataset", type=click.Path(exists=True, file_okay=False, path_type=Path), required=True)
+@click.option("--modalities", default="vision,force,tactile", show_default=True,
+              help=f"Comma-separated subset of {', '.join(sorted(MODALITIES))}; 'vision' alone is the DP baseline.")
+@click.option("--preset", type=click.Choice(PRESETS), default="cpu", show_default=True)
+@click.option("--epochs", default=10, show_default=True, type=click.IntRange(min=1))
+@click.option("--batch-size", default=64, show_default=True, type=click.IntRange(min=1))
+@click.option("--seed", default=0, show_default=True, type=int)
+@click.option("--out", type=click.Path(file_okay=False, path_type=Path), required=True, help="Run directory.")
+@click.option("--resume", is_flag=True, help="Continue the run in --out from its last epoch.")
+@click.option("--init", "init", type=click.Path(exists=True, path_type=Path), default=None,
+              help="Start from this checkpoint (fine-tuning on a few demos of a new connector).")
+@click.option("--vision-weights", type=click.Path(exists=True, dir_okay=False, path_type=Path), default=None,
+              help="Pretrained ViT weights (a local .safetensors or state-dict file).")
+@click.option("--tactile-weights", type=click.Path(exists=True, dir_okay=False, path_type=Path), default=None,
+              help="Pretrained ResNet-18 weights (a local file).")
+@click.option("--connectors", default=None, help="Train on these connectors only (comma-separated).")
+@click.option("--workers", default=0, show_default=True, type=click.IntRange(min=0), help="DataLoader workers.")
+@click.option("--max-batches", default=None, type=click.IntRange(min=1), help="Cap batches per epoch (quick runs).")
+def main(dataset: Path, modalities: str, preset: str, epochs: int, batch_size: int, seed: int, out: Path,
+         resume: bool, init: Path | None, vision_weights: Path | None, tactile_weights: Path | None,
+         connectors: str | None, workers: int, max_batches: int | None) -> None:
+    """Train a diffusion policy; launch with torchrun for several ranks (DDP, gloo on CPU, NCCL on GPU)."""
+    if (out / "train_state" / "progress.json").exists() and not resume:
+        _fail(f"{out} already holds a run; pass --resume to continue it or choose another --out")
+    init_dir = init / "checkpoint" if init is not None and (init / "checkpoint").is_dir() else init
+    cfg = TrainConfig(
+        dataset=str(dataset), out=str(out), modalities=tuple(m.strip() for m in modalities.split(",") if m.strip()),
+        preset=preset, epochs=epochs, batch_size=batch_size, seed=seed, num_workers=workers,
+        init=str(init_dir) if init_dir else None, vision_weights=str(vision_weights) if vision_weights else None,
+        tactile_weights=str(tactile_weights) if tactile_weights else None,
+        connectors=tuple(connectors.split(",")) if connectors else None, max_batches_per_epoch=max_batches)
+    try:
+        summary = train(cfg, progress=_Progress())
+    except (TrainingError, CheckpointError, PolicyConfigError) as err:
+        _fail(str(err))
+    if int(os.environ.get("RANK", "0")) == 0:
+        click.echo(f"{summary['modalities']}: {summary['epochs']} epochs, {summary['steps']} steps on "
+                   f"{summary['windows']} windows ({summary['train_episodes']} episodes, "
+                   f"{summary['val_episodes']} held out); train loss {summary['final_train_loss']:.4f}"
+                   + (f", val loss {summary['final_val_loss']:.4f}" if summary["final_val_loss"] is not None else "")
+                   + f" -> {out}")
+
+
+if __name__ == "__main__":
+    main()

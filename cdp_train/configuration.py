@@ -1,0 +1,257 @@
+"""`PolicyConfig`: every hyper-parameter of the ContactDP diffusion policy, with validation and presets.
+
+The vision-only Diffusion Policy baseline and the modality ablations are the same policy with a
+different `modalities` set. Input shapes (`wrist_image_shape`, `tactile_image_shape`, `state_dim`)
+describe the dataset; a preset gives the model sizes and can be overridden field by field.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+from dataclasses import dataclass, field, fields
+from typing import Any, ClassVar, Literal
+
+MODALITIES = frozenset({"vision", "force", "tactile", "state"})
+WRENCH_DIM = 6  # (fx, fy, fz) in N, (tx, ty, tz) in N·m
+TIMESTEP_SPACINGS = ("linspace", "leading", "trailing")
+PRESETS = ("paper", "cpu")
+
+Normalization = Literal["mean_std", "min_max"]
+
+
+class PolicyConfigError(ValueError):
+    """A `PolicyConfig` field is out of range or inconsistent with another field."""
+
+
+@dataclass(frozen=True)
+class PolicyConfig:
+    modalities: frozenset[str] = field(default_factory=lambda: frozenset({"vision", "force", "tactile"}))
+
+    # Temporal structure (paper: H = 16, n_obs_steps = 2, n_action_steps = 8, actions are dx, dy, dz in m).
+    horizon: int = 16
+    n_obs_steps: int = 2
+    n_action_steps: int = 8
+    action_dim: int = 3
+    # Image encoders see only the newest `image_obs_steps` frames; the wrench always spans n_obs_steps.
+    image_obs_steps: int = 2
+
+    # Wrist RGB -> crop (random in training, centre in eval) -> resize to vit_image_size -> ViT.
+    wrist_image_shape: tuple[int, int] = (256, 256)
+    wrist_crop_shape: tuple[int, int] = (224, 224)
+    vit_image_size: int = 224
+    vit_patch_size: int = 16
+    vit_hidden_dim: int = 768
+    vit_num_layers: int = 12
+    vit_num_heads: int = 12
+    vit_mlp_dim: int = 3072
+
+    # Tactile (frame minus the episode's first frame) -> ResNet-18 with GroupNorm.
+    tactile_image_shape: tuple[int, int] = (224, 224)
+    tactile_fingers: tuple[str, ...] = ("left", "right")
+    tactile_width: int = 64  # channels of the first ResNet stage; torchvision's resnet18 is 64
+    tactile_shared: bool = True  # one encoder for all fingers, or one per finger
+    tactile_group_channels: int = 16  # channels per GroupNorm group (as robomimic's BN -> GN swap)
+
+    # Wrist force-torque over the obs steps (+ optional high-rate window) -> MLP.
+    wrench_window: int = 0  # extra high-rate F/T samples before the newest obs step; 0 = none
+    force_mlp_dims: tuple[int, ...] = (256, 256)
+    wrench_normalization: Normalization = "mean_std"
+
+    # Optional proprioceptive state -> MLP.
+    state_dim: int = 0
+    state_mlp_dims: tuple[int, ...] = (64, 64)
+    state_normalization: Normalization = "min_max"
+
+    # Denoiser: 1-D temporal U-Net with FiLM conditioning.
+    unet_down_dims: tuple[int, ...] = (256, 512, 1024)
+    unet_kernel_size: int = 5
+    unet_n_groups: int = 8
+    diffusion_step_embed_dim: int = 256
+
+    # Diffusion (DDPM noise in training, DDIM sampling at inference).
+    num_train_timesteps: int = 100
+    num_inference_steps: int = 2
+    beta_schedule: str = "squaredcos_cap_v2"
+    beta_start: float = 1e-4
+    beta_end: float = 2e-2
+    clip_sample: bool = True
+    clip_sample_range: float = 1.0
+    # 'leading' (50, 0), chosen by measurement with 2 steps of 100 (tiny U-Net, 3 training seeds, 1000 samples):
+    #   conditional toy, c = +1 -> one 16x2 ramp, c = 0 -> either ramp; RMS to the nearest mode, c=+1 | c=0 share
+    #   of samples on a mode (share of mode 1): linspace .73-.77 | 0; leading .063-.073 | .53-.69 (.51-.54);
+    #   trailing .059-.078 | .25-.70 (.14-.45: one seed nearly lost a mode); 100 DDIM steps .012 | 1.0 (.50).
+    #   Unconditional bimodal ramps, exact (Bayes) denoiser, share on a mode: leading .90, trailing .66, linspace 0.
+    # Why trailing (99, 49) and linspace (99, 0) suffer: alpha_bar(99) = 2.4e-7, so the first step's x0 estimate
+    # amplifies the eps error ~2000x and 98-99 % of it is clipped to +-1; leading starts at t=50 (alpha_bar 0.48).
+    # Pinned by tests/test_policy_model.py::test_leading_ddim_spacing_samples_both_modes_in_two_steps.
+    timestep_spacing: str = "leading"
+    prediction_type: str = "epsilon"
+
+    # EMA of weights (diffusers EMAModel with warm-up: decay = 1 - (1 + step / inv_gamma) ** -power).
+    ema_max_decay: float = 0.9999
+    ema_power: float = 0.75
+    ema_inv_gamma: float = 1.0
+    ema_update_after_step: int = 0
+
+    # AdamW with linear warm-up then cosine decay.
+    lr: float = 1e-4
+    weight_decay: float = 1e-6
+    adam_betas: tuple[float, float] = (0.95, 0.999)
+    adam_eps: float = 1e-8
+    lr_warmup_steps: int = 500
+
+    _TUPLE_FIELDS: ClassVar[tuple[str, ...]] = (
+        "wrist_image_shape", "wrist_crop_shape", "tactile_image_shape", "tactile_fingers", "force_mlp_dims",
+        "state_mlp_dims", "unet_down_dims", "adam_betas",
+    )
+
+    def __post_init__(self) -> None:
+        # Accept lists/sets (from JSON or callers) and store the canonical immutable form.
+        object.__setattr__(self, "modalities", frozenset(self.modalities))
+        for name in self._TUPLE_FIELDS:
+            object.__setattr__(self, name, tuple(getattr(self, name)))
+        self._validate()
+
+    def _validate(self) -> None:
+        def need(ok: bool, msg: str) -> None:
+            if not ok:
+                raise PolicyConfigError(msg)
+
+        need(bool(self.modalities), "modalities must not be empty")
+        need(self.modalities <= MODALITIES, f"unknown modalities {sorted(self.modalities - MODALITIES)}; "
+                                            f"choose from {sorted(MODALITIES)}")
+        need(self.horizon >= 1 and self.n_obs_steps >= 1 and self.action_dim >= 1,
+             "horizon, n_obs_steps and action_dim must be >= 1")
+        need(1 <= self.n_action_steps <= self.horizon, f"n_action_steps must be in 1..horizon ({self.horizon})")
+        need(1 <= self.image_obs_steps <= self.n_obs_steps, f"image_obs_steps must be in 1..n_obs_steps "
+                                                            f"({self.n_obs_steps})")
+        for name in ("wrist_image_shape", "wrist_crop_shape", "tactile_image_shape"):
+            shape = getattr(self, name)
+            need(len(shape) == 2 and all(s >= 1 for s in shape), f"{name} must be (height, width), got {shape}")
+        need(all(c <= s for c, s in zip(self.wrist_crop_shape, self.wrist_image_shape, strict=True)),
+             f"wrist_crop_shape {self.wrist_crop_shape} exceeds wrist_image_shape {self.wrist_image_shape}")
+        need(self.vit_image_size % self.vit_patch_size == 0, "vit_image_size must be a multiple of vit_patch_size")
+        need(self.vit_hidden_dim % self.vit_num_heads == 0, "vit_hidden_dim must be a multiple of vit_num_heads")
+        need(min(self.vit_num_layers, self.vit_mlp_dim) >= 1, "vit_num_layers and vit_mlp_dim must be >= 1")
+        need(len(self.tactile_fingers) >= 1 and len(set(self.tactile_fingers)) == len(self.tactile_fingers),
+             "tactile_fingers must be distinct names")
+        need(self.tactile_group_channels >= 1 and self.tactile_width % self.tactile_group_channels == 0,
+             "tactile_width must be a multiple of tactile_group_channels")
+        need(self.wrench_window >= 0, "wrench_window must be >= 0")
+        need(len(self.force_mlp_dims) >= 1 and min(self.force_mlp_dims) >= 1, "force_mlp_dims must be positive")
+        need(len(self.state_mlp_dims) >= 1 and min(self.state_mlp_dims) >= 1, "state_mlp_dims must be positive")
+        need("state" not in self.modalities or self.state_dim >= 1, "modality 'state' needs state_dim >= 1")
+        for name in ("wrench_normalization", "state_normalization"):
+            need(getattr(self, name) in ("mean_std", "min_max"), f"{name} must be 'mean_std' or 'min_max'")
+        levels = len(self.unet_down_dims)
+        need(levels >= 1 and all(d % self.unet_n_groups == 0 for d in self.unet_down_dims),
+             f"unet_down_dims must be multiples of unet_n_groups ({self.unet_n_groups})")
+        need(self.horizon % 2 ** (levels - 1) == 0, f"horizon {self.horizon} must be divisible by 2**{levels - 1} "
+                                                     f"for a {levels}-level U-Net")
+        need(self.unet_kernel_size % 2 == 1, "unet_kernel_size must be odd")
+        need(self.diffusion_step_embed_dim >= 4 and self.diffusion_step_embed_dim % 2 == 0,
+             "diffusion_step_embed_dim must be even and >= 4")
+        need(1 <= self.num_inference_steps <= self.num_train_timesteps,
+             "num_inference_steps must be in 1..num_train_timesteps")
+        need(self.timestep_spacing in TIMESTEP_SPACINGS, f"timestep_spacing must be one of {TIMESTEP_SPACINGS}")
+        need(self.prediction_type == "epsilon", "only prediction_type='epsilon' is supported")
+        need(0.0 < self.ema_max_decay < 1.0, "ema_max_decay must be in (0, 1)")
+        need(self.lr > 0 and self.weight_decay >= 0 and self.lr_warmup_steps >= 0, "bad optimizer settings")
+
+    # ---- derived -------------------------------------------------------------------------------------------
+
+    def uses(self, modality: str) -> bool:
+        return modality in self.modalities
+
+    @property
+    def modality_label(self) -> str:
+        """'vision+force+tactile' style name, in a fixed order, for tables and run names."""
+        return "+".join(m for m in ("vision", "force", "tactile", "state") if m in self.modalities)
+
+    def input_features(self) -> dict[str, tuple[int, ...]]:
+        """Batch keys this config reads and their per-sample shapes (the dataset schema it expects)."""
+        feats: dict[str, tuple[int, ...]] = {"action": (self.horizon, self.action_dim)}
+        if self.uses("vision"):
+            feats["observation.images.wrist"] = (self.n_obs_steps, 3, *self.wrist_image_shape)
+        if self.uses("tactile"):
+            for finger in self.tactile_fingers:
+                feats[f"observation.images.tactile_{finger}"] = (self.n_obs_steps, 3, *self.tactile_image_shape)
+                feats[f"observation.images.tactile_{finger}_reference"] = (3, *self.tactile_image_shape)
+        if self.uses("force"):
+            feats["observation.wrench"] = (self.n_obs_steps, WRENCH_DIM)
+            if self.wrench_window:
+                feats["observation.wrench_window"] = (self.wrench_window, WRENCH_DIM)
+        if self.uses("state"):
+            feats["observation.state"] = (self.n_obs_steps, self.state_dim)
+        return feats
+
+    # ---- serialisation -------------------------------------------------------------------------------------
+
+    def to_dict(self) -> dict[str, Any]:
+        out: dict[str, Any] = {}
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if f.name == "modalities":
+                value = sorted(value)
+            elif isinstance(value, tuple):
+                value = list(value)
+            out[f.name] = value
+        return out
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> PolicyConfig:
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise PolicyConfigError(f"unknown PolicyConfig fields {unknown}")
+        return cls(**data)
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), sort_keys=True, indent=2)
+
+    def config_hash(self) -> str:
+        """16 hex digits of SHA-256 over the canonical JSON; equal configs hash equal across runs and machines."""
+        canonical = json.dumps(self.to_dict(), sort_keys=True, separators=(",", ":"))
+        return hashlib.sha256(canonical.encode()).hexdigest()[:16]
+
+    def diff(self, other: PolicyConfig) -> dict[str, tuple[Any, Any]]:
+        """Fields that differ: name -> (self's value, other's value)."""
+        a, b = self.to_dict(), other.to_dict()
+        return {k: (a[k], b[k]) for k in a if a[k] != b[k]}
+
+    @classmethod
+    def preset(cls, name: str, **overrides: Any) -> PolicyConfig:
+        """'paper': ViT-B/16 at 224, full ResNet-18, U-Net 256/512/1024 (a GPU). 'cpu': sized for 2 CPU cores."""
+        if name not in _PRESETS:
+            raise PolicyConfigError(f"unknown preset {name!r}; choose from {PRESETS}")
+        return dataclasses.replace(_PRESETS[name], **overrides)
+
+
+# 'cpu' is sized for 10 epochs of ~30k windows in <= 30 min on 2 cores (issue 5: full-width ResNet-18 tactile,
+# a 256/512/1024 U-Net or ViT-B/16 do not fit). benchmarks/policy_speed.py measured V+F+T at 263 samples/s
+# fwd+bwd+AdamW (batch 64, fp32), i.e. 19 min, and 5.6 ms per chunk compiled in bf16 (torch 2.14).
+_PRESETS: dict[str, PolicyConfig] = {
+    "paper": PolicyConfig(),
+    "cpu": PolicyConfig(
+        image_obs_steps=1,
+        wrist_image_shape=(96, 96),  # cdp_sim's wrist camera
+        wrist_crop_shape=(88, 88),
+        vit_image_size=64,
+        vit_patch_size=16,
+        vit_hidden_dim=192,
+        vit_num_layers=6,
+        vit_num_heads=3,
+        vit_mlp_dim=768,
+        tactile_image_shape=(64, 64),
+        tactile_width=16,
+        force_mlp_dims=(128, 128),
+        unet_down_dims=(64, 128, 256),
+        diffusion_step_embed_dim=128,
+    ),
+}
+
+
+def preset(name: str, **overrides: Any) -> PolicyConfig:
+    return PolicyConfig.preset(name, **overrides)

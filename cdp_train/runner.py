@@ -1,0 +1,96 @@
+"""The closed-loop policy runner: observation queue → action chunk → receding-horizon execution.
+
+Plugs into the simulator (and ``cdp-collect --controller policy:CHECKPOINT``) through the same
+interface as the scripted demonstrator: ``reset(obs, info)`` then ``act(obs, info)`` once per policy
+step. It predicts ``horizon`` increments from the last ``n_obs_steps`` observations, executes the
+``n_action_steps`` that start at the current step, then re-plans; the hybrid controller tracks the
+resulting virtual target at its own rate in between. Observations go through the same codecs as the
+training data (JPEG for the wrist camera, lossless for the pads), so the policy sees what it was
+trained on.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+
+from cdp_data.recorder import JPEG_QUALITY
+from cdp_sim.demonstrator import DemonstratorStep
+from cdp_train.checkpoint import CheckpointError, load_policy
+from cdp_train.modeling import DiffusionPolicy
+
+
+def _chw(image: np.ndarray) -> torch.Tensor:
+    return torch.from_numpy(np.ascontiguousarray(image.transpose(2, 0, 1), dtype=np.float32) / 255.0)
+
+
+def _as_recorded_jpeg(rgb: np.ndarray) -> np.ndarray:
+    ok, buf = cv2.imencode(".jpg", rgb[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])
+    return cv2.imdecode(buf, cv2.IMREAD_COLOR)[..., ::-1]
+
+
+class PolicyController:
+    name = "policy"
+
+    def __init__(self, policy: DiffusionPolicy, checkpoint: str = "", seed: int = 0):
+        self.policy = policy.eval()
+        self.config = policy.config
+        self.checkpoint = checkpoint
+        self._generator = torch.Generator().manual_seed(seed)
+        self._observations: deque = deque(maxlen=self.config.n_obs_steps)
+        self._actions: deque = deque()
+        self._references: dict[str, torch.Tensor] = {}
+
+    def describe(self) -> dict:
+        return {"controller": self.name, "config_hash": self.config.config_hash(), "thresholds": {},
+                "checkpoint": self.checkpoint}
+
+    def reset(self, obs: dict, info: dict) -> None:
+        self._observations.clear()
+        self._actions.clear()
+        self._references = {f"observation.images.tactile_{side}_reference": _chw(obs[f"tactile_{side}"])
+                            for side in ("left", "right")}
+        if info.get("seed") is not None:  # the same episode seed draws the same diffusion noise
+            self._generator.manual_seed(int(info["seed"]))
+
+    def _frame(self, obs: dict) -> dict[str, torch.Tensor]:
+        return {
+            "observation.images.wrist": _chw(_as_recorded_jpeg(obs["wrist_rgb"])),
+            "observation.images.tactile_left": _chw(obs["tactile_left"]),
+            "observation.images.tactile_right": _chw(obs["tactile_right"]),
+            "observation.wrench": torch.from_numpy(np.asarray(obs["wrench"], dtype=np.float32)),
+            "observation.state": torch.from_numpy(np.concatenate([obs["tcp_pos"], obs["target_pos"]])
+                                                  .astype(np.float32)),
+        }
+
+    def observation_batch(self) -> dict[str, torch.Tensor]:
+        """The queued observations as a batch of one; the queue is padded with its oldest frame."""
+        frames = list(self._observations)
+        frames = [frames[0]] * (self.config.n_obs_steps - len(frames)) + frames
+        batch = {key: torch.stack([f[key] for f in frames])[None] for key in frames[0]}
+        batch |= {key: ref[None] for key, ref in self._references.items()}
+        return batch
+
+    def act(self, obs: dict, info: dict) -> DemonstratorStep:
+        self._observations.append(self._frame(obs))
+        if not self._actions:
+            chunk = self.policy.predict_action_chunk(self.observation_batch(), generator=self._generator)[0]
+            start = self.config.n_obs_steps - 1
+            self._actions.extend(chunk[start:start + self.config.n_action_steps].numpy())
+        return DemonstratorStep(np.asarray(self._actions.popleft(), dtype=np.float64), "policy")
+
+
+def make_policy_controller(env, argument: str | None) -> PolicyController:
+    """Controller factory registered as ``policy`` (``--controller policy:CHECKPOINT_DIR``)."""
+    if not argument:
+        raise ValueError("give the checkpoint directory: policy:CHECKPOINT_DIR")
+    path = Path(argument)
+    try:
+        policy = load_policy(path / "checkpoint" if (path / "checkpoint").is_dir() else path)
+    except CheckpointError as err:
+        raise ValueError(str(err)) from None
+    return PolicyController(policy, checkpoint=str(path))

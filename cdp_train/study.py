@@ -1,0 +1,211 @@
+"""The study: the paper's experiments reproduced in simulation, stage by stage, resumably.
+
+Stages (each skipped when already done; every stage is itself resumable):
+  demos      scripted demonstrations on the in-domain connectors
+  dataset    force-threshold segmentation into shards
+  train      one shared policy per modality set: vision, vision+force, vision+force+tactile
+  eval       closed-loop episodes per connector and policy, seeds disjoint from training
+  zero_shot  vision and ContactDP on the out-of-domain connectors
+  finetune   ContactDP fine-tuned on a few demos of one unseen connector, evaluated again
+  results    the paper's tables with our numbers beside theirs, plots, summary.json
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import platform
+import sys
+import time
+from collections.abc import Callable
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+
+from cdp_sim.config import SimConfig
+
+IN_DOMAIN = ("te_mini_umnl_6", "te_umnl_15", "te_mini_umnl_4")
+OUT_OF_DOMAIN = ("te_micro_mnl_6_black", "molex_6", "usb_a")
+POLICIES = {"vision": ("vision",), "vision+force": ("vision", "force"),
+            "vision+force+tactile": ("vision", "force", "tactile")}
+CONTACTDP = "vision+force+tactile"
+EVAL_SEED = 100_000  # evaluation and fine-tuning seeds never meet the training demos' (0, 1, ...)
+FINETUNE_SEED = 200_000
+STAGES = ("demos", "dataset", "train", "eval", "zero_shot", "finetune", "results")
+
+
+@dataclass(frozen=True)
+class StudyConfig:
+    out: str = "runs/study"
+    results: str = "results"
+    demos_per_connector: int = 100
+    eval_episodes: int = 50
+    finetune_demos: int = 10
+    epochs: int = 10
+    finetune_epochs: int = 10
+    batch_size: int = 64
+    max_batches_per_epoch: int | None = None
+    preset: str = "cpu"
+    seed: int = 0
+    workers: int = 2
+    finetune_connector: str = "molex_6"
+    policy_overrides: tuple[tuple[str, object], ...] = ()  # PolicyConfig fields over the preset's
+
+
+PRESETS = {
+    "full": StudyConfig(),
+    # The same stages, tiny: the README's main job and a test run it.
+    "quick": StudyConfig(out="runs/study_quick", results="runs/study_quick/results", demos_per_connector=3,
+                         eval_episodes=2, finetune_demos=2, epochs=1, finetune_epochs=1, batch_size=16,
+                         max_batches_per_epoch=4),
+}
+
+
+class Study:
+    def __init__(self, cfg: StudyConfig, log: Callable[[str], None] = print):
+        self.cfg = cfg
+        self.root = Path(cfg.out)
+        self.log = log
+        self.root.mkdir(parents=True, exist_ok=True)
+        self._state_path = self.root / "stages.json"
+        self.state = json.loads(self._state_path.read_text()) if self._state_path.is_file() else {}
+        settings = json.loads(json.dumps(dataclasses.asdict(cfg)))
+        saved = self.state.get("config")
+        if saved and saved != settings:
+            raise ValueError(f"{self._state_path}: this study was started with other settings; use another --out")
+        self.state["config"] = settings
+
+    # ---------------------------------------------------------------- bookkeeping
+    def _done(self, stage: str) -> bool:
+        return self.state.get("stages", {}).get(stage, {}).get("done", False)
+
+    def _mark(self, stage: str, wall_s: float, **facts) -> None:
+        self.state.setdefault("stages", {})[stage] = {"done": True, "wall_s": round(wall_s, 1), **facts}
+        tmp = self._state_path.with_name("stages.json.tmp")
+        tmp.write_text(json.dumps(self.state, indent=1))
+        os.replace(tmp, self._state_path)
+
+    def run(self, stages: tuple[str, ...] = STAGES) -> dict:
+        for stage in stages:
+            if self._done(stage):
+                self.log(f"[{stage}] done already ({self.state['stages'][stage]['wall_s']} s), skipped")
+                continue
+            self.log(f"[{stage}] running")
+            start = time.perf_counter()
+            facts = getattr(self, f"stage_{stage}")() or {}
+            self._mark(stage, time.perf_counter() - start, **facts)
+            self.log(f"[{stage}] finished in {time.perf_counter() - start:.0f} s")
+        return self.state
+
+    # ---------------------------------------------------------------- stages
+    def _collect(self, out: Path, connectors, episodes: int, seed: int, controller: str = "scripted") -> dict:
+        from cdp_data.collect import RunIndex, pending_jobs, plan_jobs, run_jobs
+
+        out.mkdir(parents=True, exist_ok=True)
+        index = RunIndex(out)
+        todo, _ = pending_jobs(plan_jobs(list(connectors), episodes, seed, controller), out, index)
+        start = time.perf_counter()
+        with _one_thread_per_worker(self.cfg.workers):
+            for n, _row in enumerate(run_jobs(todo, out, SimConfig(), self.cfg.workers, index.add), 1):
+                if n % 10 == 0 or n == len(todo):
+                    eta = (time.perf_counter() - start) / n * (len(todo) - n)
+                    self.log(f"  {out.name}: {n}/{len(todo)} episodes, ETA {eta:.0f} s")
+        rows = list(index.rows.values())
+        return {"episodes": len(rows), "successes": sum(r["success"] for r in rows)}
+
+    def stage_demos(self) -> dict:
+        return self._collect(self.root / "demos", IN_DOMAIN, self.cfg.demos_per_connector, self.cfg.seed)
+
+    def _segment(self, runs: Path, dataset: Path) -> dict:
+        from cdp_data.segment_cli import episode_files, segment_into
+        from cdp_data.shards import TACTILE, WRIST, ShardWriter
+
+        summary = segment_into(ShardWriter(dataset, 10.0, [WRIST, *TACTILE]), episode_files((runs,)), check=True)
+        agree = sum(c.agrees for c in summary.checks)
+        return {"episodes": summary.added + summary.already, "skipped": summary.skipped,
+                "boundary_agreement": f"{agree}/{len(summary.checks)}"}
+
+    def stage_dataset(self) -> dict:
+        return self._segment(self.root / "demos", self.root / "dataset")
+
+    def _train(self, name: str, modalities, dataset: Path, out: Path, epochs: int, init: str | None = None,
+               connectors=None) -> dict:
+        from cdp_train.train import TrainConfig, train
+
+        start = time.perf_counter()
+
+        def progress(done: int, total: int, message: str) -> None:
+            if done % 50 == 0 or done == total:
+                eta = (time.perf_counter() - start) / done * (total - done)
+                self.log(f"  {name}: {message}, batch {done}/{total}, ETA {eta:.0f} s")
+
+        cfg = TrainConfig(dataset=str(dataset), out=str(out), modalities=tuple(modalities), preset=self.cfg.preset,
+                          epochs=epochs, batch_size=self.cfg.batch_size, seed=self.cfg.seed, init=init,
+                          connectors=connectors, max_batches_per_epoch=self.cfg.max_batches_per_epoch,
+                          policy_overrides=() if init else self.cfg.policy_overrides)
+        summary = train(cfg, progress)
+        return {"final_train_loss": summary["final_train_loss"], "final_val_loss": summary["final_val_loss"],
+                "steps": summary["steps"], "wall_s": round(time.perf_counter() - start, 1)}
+
+    def stage_train(self) -> dict:
+        return {name: self._train(name, modalities, self.root / "dataset", self.root / "policies" / name,
+                                  self.cfg.epochs) for name, modalities in POLICIES.items()}
+
+    def _evaluate(self, policy_dir: Path, out: Path, connectors) -> dict:
+        return self._collect(out, connectors, self.cfg.eval_episodes, EVAL_SEED, f"policy:{policy_dir}")
+
+    def stage_eval(self) -> dict:
+        return {name: self._evaluate(self.root / "policies" / name, self.root / "eval" / name, IN_DOMAIN)
+                for name in POLICIES}
+
+    def stage_zero_shot(self) -> dict:
+        return {name: self._evaluate(self.root / "policies" / name, self.root / "zero_shot" / name, OUT_OF_DOMAIN)
+                for name in ("vision", CONTACTDP)}
+
+    def stage_finetune(self) -> dict:
+        connector = self.cfg.finetune_connector
+        demos = self.root / "finetune" / "demos"
+        self._collect(demos, (connector,), self.cfg.finetune_demos, FINETUNE_SEED)
+        self._segment(demos, self.root / "finetune" / "dataset")
+        trained = self._train("finetune", POLICIES[CONTACTDP], self.root / "finetune" / "dataset",
+                              self.root / "finetune" / "policy", self.cfg.finetune_epochs,
+                              init=str(self.root / "policies" / CONTACTDP / "checkpoint"))
+        evaluated = self._evaluate(self.root / "finetune" / "policy", self.root / "finetune" / "eval", (connector,))
+        return {"train": trained, "eval": evaluated}
+
+    def stage_results(self) -> dict:
+        from cdp_train.study_results import write_results
+
+        wall = {s: v["wall_s"] for s, v in self.state.get("stages", {}).items()}
+        write_results(self.root, Path(self.cfg.results), self.cfg, wall, _environment(), self.log)
+        return {}
+
+
+@contextmanager
+def _one_thread_per_worker(workers: int):
+    """Episode workers are spawned processes: with several of them, each runs torch on one thread
+    (they read the variables when they start), so policy rollouts don't oversubscribe the cores."""
+    saved = {k: os.environ.get(k) for k in ("OMP_NUM_THREADS", "MKL_NUM_THREADS")}
+    if workers > 1:
+        os.environ.update({k: "1" for k in saved})
+    try:
+        yield
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
+
+def _environment() -> dict:
+    import mujoco
+    import torch
+
+    import cdp_data
+
+    return {"command": " ".join(["cdp-study", *sys.argv[1:]]) if sys.argv else "cdp-study",
+            "python": platform.python_version(), "machine": f"{platform.machine()}, {os.cpu_count()} CPU cores",
+            "platform": platform.platform(), "contactdp": cdp_data.__version__, "torch": torch.__version__,
+            "mujoco": mujoco.__version__}

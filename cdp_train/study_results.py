@@ -1,0 +1,201 @@
+"""The study's outputs: the paper's four tables with our numbers beside theirs, failure analysis,
+plots (through cdp-report), ``summary.json`` and the record of how it was run."""
+
+from __future__ import annotations
+
+import json
+import math
+from collections import Counter
+from collections.abc import Callable, Sequence
+from dataclasses import asdict
+from pathlib import Path
+
+from cdp_data import paper_reference
+from cdp_data.mcap_reader import read_episode
+from cdp_data.metrics import GroupMetrics, Sidecar, episode_metrics, summarize
+from cdp_data.report import (
+    ReportOptions,
+    RunInput,
+    Table,
+    build_content,
+    find_episodes,
+    format_rate,
+    load_episode,
+    metric_cells,
+    write_report,
+)
+from cdp_data.segment import UnsegmentableEpisode, segment_episode
+
+METRIC_HEADERS = ["S (succ/eps)", "T̄s [s]", "F̄z (all) [N]", "F̄z (success) [N]", "Fz^max (all) [N]",
+                  "Fz^max (success) [N]"]
+LABELS = {"vision": "V", "vision+force": "V+F", "vision+force+tactile": "V+F+T"}
+METHOD = {"vision": "Vision-based DP", "vision+force": "V+F", "vision+force+tactile": "ContactDP"}
+
+
+def _paper_cells(row: paper_reference.PaperRow) -> list[str]:
+    cells = [f"{row.success_rate:.3f}"]
+    for metric in paper_reference.METRICS[1:]:
+        value = getattr(row, metric)
+        std = row.std.get(metric)
+        cells.append("" if value is None else f"{value:.2f}" + (f" ± {std:.2f}" if std is not None else ""))
+    return cells
+
+
+class _Runs:
+    """Episode metrics of every evaluation run of the study, read once."""
+
+    def __init__(self, root: Path):
+        self.root = root
+        self.metrics: dict[str, list] = {}
+        self.failed_phase: dict[str, Counter] = {}
+
+    def load(self, label: str, run_dir: Path) -> list:
+        episodes, last_phases = [], Counter()
+        for path in sorted(run_dir.glob("*.mcap")):
+            episode = read_episode(path)
+            m = episode_metrics(episode, run=label)
+            episodes.append(m)
+            if not m.success:
+                last_phases[(m.connector, m.termination_reason, _last_phase(episode))] += 1
+        self.metrics[label] = episodes
+        self.failed_phase[label] = last_phases
+        return episodes
+
+    def group(self, label: str, connectors: Sequence[str] | None = None) -> GroupMetrics:
+        chosen = [m for m in self.metrics[label] if connectors is None or m.connector in connectors]
+        return summarize((label,), chosen)
+
+
+def _last_phase(episode) -> str:
+    try:
+        phases = segment_episode(episode, 10.0).phases
+    except (UnsegmentableEpisode, KeyError):
+        return "approach (no contact)"
+    return next((p for p in reversed(phases) if p not in ("success", "failure")), phases[-1])
+
+
+def _rate(g: GroupMetrics) -> float | None:
+    return None if math.isnan(g.success_rate) else round(g.success_rate, 4)
+
+
+def write_results(root: Path, results: Path, cfg, wall_s: dict, environment: dict,
+                  log: Callable[[str], None] = print) -> dict:
+    from cdp_train.study import CONTACTDP, IN_DOMAIN, OUT_OF_DOMAIN, POLICIES
+
+    results.mkdir(parents=True, exist_ok=True)
+    runs = _Runs(root)
+    for name in POLICIES:
+        runs.load(f"eval/{name}", root / "eval" / name)
+    for name in ("vision", CONTACTDP):
+        runs.load(f"zero_shot/{name}", root / "zero_shot" / name)
+    runs.load("finetune", root / "finetune" / "eval")
+
+    tables: list[tuple[str, Table]] = []
+    # Table I (the paper's tab:comparison): overall in-domain.
+    rows = []
+    for name in POLICIES:
+        rows.append([f"ours: {METHOD[name]}", *metric_cells(runs.group(f"eval/{name}", IN_DOMAIN))])
+    for row in paper_reference.rows_for(None):
+        rows.append([f"paper: {row.method}", *_paper_cells(row)])
+    title = f"Table I — overall in-domain performance ({cfg.eval_episodes} episodes per connector)"
+    tables.append(("table1_overall", Table(title,
+                                            ["method", *METRIC_HEADERS], rows)))
+    # The modality ablation, per connector.
+    rows = []
+    for name, modalities in POLICIES.items():
+        for connector in IN_DOMAIN:
+            g = runs.group(f"eval/{name}", [connector])
+            paper = [r for r in paper_reference.rows_for(connector) if r.table == "I" and r.method == LABELS[name]]
+            marks = ["✓" if m in modalities else "✗" for m in ("vision", "force", "tactile")]
+            rows.append([connector, *marks, *metric_cells(g), f"{paper[0].success_rate:.3f}" if paper else ""])
+    tables.append(("table2_ablation", Table("Modality ablation per connector (paper's Table I layout)",
+                                             ["connector", "vision", "force", "tactile", *METRIC_HEADERS,
+                                              "paper S"], rows)))
+    # Zero-shot success.
+    rows = []
+    for connector in OUT_OF_DOMAIN:
+        cells = [connector]
+        for name in ("vision", CONTACTDP):
+            cells.append(format_rate(runs.group(f"zero_shot/{name}", [connector])))
+        for method in ("Vision-based DP", "ContactDP"):
+            paper = [r for r in paper_reference.rows_for(connector) if r.table == "IV" and r.method == method]
+            cells.append(f"{paper[0].success_rate:.3f}" if paper else "")
+        rows.append(cells)
+    tables.append(("table3_zero_shot", Table("Zero-shot success on unseen connectors",
+                                              ["connector", "ours: vision DP", "ours: ContactDP",
+                                               "paper: vision DP", "paper: ContactDP"], rows)))
+    # Fine-tuning on the unseen connector.
+    connector = cfg.finetune_connector
+    before = runs.group(f"zero_shot/{CONTACTDP}", [connector])
+    after = runs.group("finetune", [connector])
+    rows = [["ours: 0 demos", *metric_cells(before)], [f"ours: {cfg.finetune_demos} demos", *metric_cells(after)]]
+    rows += [[f"paper: {r.method.split(', ')[1]}", *_paper_cells(r)] for r in paper_reference.rows_for(connector)
+             if r.table == "III"]
+    tables.append(("table4_finetune", Table(f"{connector}: zero-shot and after fine-tuning ContactDP",
+                                             ["demos", *METRIC_HEADERS], rows)))
+    # Where and why episodes failed.
+    rows = []
+    for label, counter in runs.failed_phase.items():
+        for (conn, reason, phase), n in sorted(counter.items()):
+            rows.append([label, conn, reason, phase, str(n)])
+    tables.append(("failures", Table("Failed episodes: termination reason and the last phase reached",
+                                      ["run", "connector", "termination", "last phase", "episodes"], rows)))
+
+    markdown = [f"# Study results\n\nGenerated by `{environment['command']}`; settings in `run_info.json`.\n"]
+    for name, table in tables:
+        markdown.append(table.to_markdown())
+        (results / f"{name}.csv").write_text(_csv(table))
+    (results / "tables.md").write_text("\n\n".join(markdown) + "\n")
+
+    summary = {
+        "in_domain": {name: {**{c: _rate(runs.group(f"eval/{name}", [c])) for c in IN_DOMAIN},
+                             "overall": _rate(runs.group(f"eval/{name}", IN_DOMAIN))} for name in POLICIES},
+        "zero_shot": {c: {"vision": _rate(runs.group("zero_shot/vision", [c])),
+                          CONTACTDP: _rate(runs.group(f"zero_shot/{CONTACTDP}", [c]))} for c in OUT_OF_DOMAIN},
+        "finetune": {"connector": connector, "demos": cfg.finetune_demos, "before": _rate(before),
+                     "after": _rate(after)},
+        "wall_time_s": wall_s,
+    }
+    (results / "summary.json").write_text(json.dumps(summary, indent=2))
+    (results / "run_info.json").write_text(json.dumps({"environment": environment, "study": asdict(cfg),
+                                                       "seeds": _seeds(cfg), "wall_time_s": wall_s}, indent=2))
+    _plots(root, results / "report", log)
+    log(f"results: {results / 'tables.md'}")
+    return summary
+
+
+def _seeds(cfg) -> dict:
+    from cdp_train.study import EVAL_SEED, FINETUNE_SEED
+
+    return {"demos": f"{cfg.seed}..{cfg.seed + cfg.demos_per_connector - 1} per connector",
+            "evaluation": f"{EVAL_SEED}..{EVAL_SEED + cfg.eval_episodes - 1} per connector",
+            "finetune_demos": f"{FINETUNE_SEED}..{FINETUNE_SEED + cfg.finetune_demos - 1}",
+            "training": cfg.seed}
+
+
+def _csv(table: Table) -> str:
+    import csv
+    import io
+
+    buf = io.StringIO()
+    writer = csv.writer(buf)
+    writer.writerow(table.header)
+    writer.writerows(table.rows)
+    return buf.getvalue()
+
+
+def _plots(root: Path, out: Path, log) -> None:
+    """cdp-report's comparison of the in-domain runs (success per connector, Fz traces, peaks)."""
+    from cdp_train.study import POLICIES
+
+    inputs = [RunInput(LABELS[name], root / "eval" / name) for name in POLICIES]
+    records, left_out = [], []
+    for run in inputs:
+        files, left = find_episodes(run)
+        left_out += left
+        for path in files:
+            _, record = load_episode(path, run.label, Sidecar())
+            records.append(record)
+    options = ReportOptions(group_by=("connector", "run"), compare=True, paper_reference=True)
+    write_report(build_content(inputs, records, left_out, options), out)
+    log(f"plots: {out / 'report.html'}")

@@ -1,0 +1,41 @@
+import dataclasses
+import json
+from pathlib import Path
+
+import nbformat
+from nbclient import NotebookClient
+
+from cdp_train.study import PRESETS, STAGES, Study
+from tests.test_training import TINY
+
+NOTEBOOK = Path(__file__).parents[1] / "notebooks" / "study_results.ipynb"
+
+
+def test_quick_study_runs_every_stage_resumes_and_feeds_the_notebook(tmp_path, monkeypatch):
+    cfg = dataclasses.replace(PRESETS["quick"], out=str(tmp_path / "study"), results=str(tmp_path / "results"),
+                              demos_per_connector=2, eval_episodes=1, finetune_demos=1, max_batches_per_epoch=1,
+                              batch_size=4, workers=1, policy_overrides=TINY)
+    lines = []
+    state = Study(cfg, log=lines.append).run()
+    assert all(state["stages"][s]["done"] for s in STAGES)
+    results = tmp_path / "results"
+    summary = json.loads((results / "summary.json").read_text())
+    assert set(summary["in_domain"]) == {"vision", "vision+force", "vision+force+tactile"}
+    assert set(summary["in_domain"]["vision"]) == {"te_mini_umnl_6", "te_umnl_15", "te_mini_umnl_4", "overall"}
+    assert set(summary["zero_shot"]) == {"te_micro_mnl_6_black", "molex_6", "usb_a"}
+    assert summary["finetune"]["connector"] == "molex_6" and summary["finetune"]["demos"] == 1
+    assert set(summary["wall_time_s"]) >= {"demos", "dataset", "train", "eval", "zero_shot", "finetune"}
+    for name in ("tables.md", "table1_overall.csv", "table2_ablation.csv", "table3_zero_shot.csv",
+                 "table4_finetune.csv", "run_info.json", "report/report.html"):
+        assert (results / name).is_file(), name
+    assert "paper: ContactDP" in (results / "tables.md").read_text()
+    again = []
+    Study(cfg, log=again.append).run()
+    assert all("done already" in line for line in again)  # a rerun skips finished stages
+
+    monkeypatch.setenv("CDP_RESULTS", str(results))
+    notebook = nbformat.read(NOTEBOOK, as_version=4)
+    NotebookClient(notebook, timeout=300, kernel_name="python3",
+                   resources={"metadata": {"path": str(NOTEBOOK.parent)}}).execute()
+    assert (results / "figures" / "in_domain_success.png").is_file()
+    assert (results / "figures" / "generalization.png").is_file()

@@ -1,0 +1,142 @@
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+from click.testing import CliRunner
+from safetensors.torch import load_file
+
+from cdp_data.collect import Job, record_episode
+from cdp_data.mcap_reader import read_episode
+from cdp_data.segment_cli import main as segment_main
+from cdp_sim.config import SimConfig
+from cdp_sim.env import InsertionEnv
+from cdp_sim.rollout import run_episode
+from cdp_train.checkpoint import load_policy
+from cdp_train.cli import main as train_main
+from cdp_train.runner import PolicyController
+from cdp_train.train import TrainConfig, TrainingError, train
+
+TINY = (("vit_hidden_dim", 32), ("vit_num_layers", 1), ("vit_num_heads", 2), ("vit_mlp_dim", 32),
+        ("unet_down_dims", (16, 32)), ("diffusion_step_embed_dim", 16), ("tactile_width", 16),
+        ("force_mlp_dims", (32,)))
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    root = tmp_path_factory.mktemp("train")
+    for connector in ("te_mini_umnl_6", "usb_a"):
+        for seed in range(3):
+            record_episode(Job(connector, seed, "scripted"), root / "demos", SimConfig())
+    result = CliRunner().invoke(segment_main, [str(root / "demos"), "--out", str(root / "ds")])
+    assert result.exit_code == 0, result.output
+    return root / "ds"
+
+
+def _config(dataset, out, **kw) -> TrainConfig:
+    base = dict(dataset=str(dataset), out=str(out), epochs=2, batch_size=8, max_batches_per_epoch=3,
+                policy_overrides=TINY, val_fraction=0.2)
+    return TrainConfig(**(base | kw))
+
+
+def test_training_writes_a_run_directory(dataset, tmp_path):
+    summary = train(_config(dataset, tmp_path / "run"))
+    run = tmp_path / "run"
+    for name in ("train_config.json", "policy_config.json", "losses.csv", "losses.png", "summary.json",
+                 "checkpoint/model.safetensors", "checkpoint/ema.safetensors", "checkpoint/config.json"):
+        assert (run / name).is_file(), name
+    assert summary["steps"] == 6 and summary["val_episodes"] == 1 and summary["final_val_loss"] is not None
+    assert len((run / "losses.csv").read_text().splitlines()) == 3
+
+
+def test_resume_after_a_kill_gives_the_uninterrupted_result(dataset, tmp_path):
+    train(_config(dataset, tmp_path / "straight"))
+
+    class Killed(Exception):
+        pass
+
+    def kill_in_second_epoch(done, total, message):
+        if done == 4:
+            raise Killed
+
+    with pytest.raises(Killed):
+        train(_config(dataset, tmp_path / "resumed"), progress=kill_in_second_epoch)
+    assert json.loads((tmp_path / "resumed" / "train_state" / "progress.json").read_text())["epoch"] == 1
+    train(_config(dataset, tmp_path / "resumed"))
+    a = load_file(str(tmp_path / "straight" / "checkpoint" / "model.safetensors"))
+    b = load_file(str(tmp_path / "resumed" / "checkpoint" / "model.safetensors"))
+    assert a.keys() == b.keys()
+    for key in a:
+        torch.testing.assert_close(a[key], b[key], rtol=1e-5, atol=1e-6, msg=key)
+    with pytest.raises(TrainingError, match="other settings"):
+        train(_config(dataset, tmp_path / "resumed", batch_size=4))
+
+
+def test_cli_trains_the_cpu_preset_and_refuses_to_overwrite(dataset, tmp_path):
+    args = ["--dataset", str(dataset), "--out", str(tmp_path / "run"), "--modalities", "vision", "--epochs", "1",
+            "--batch-size", "4", "--max-batches", "1"]
+    result = CliRunner().invoke(train_main, args)
+    assert result.exit_code == 0, result.output
+    assert "vision: 1 epochs, 1 steps" in result.output
+    again = CliRunner().invoke(train_main, args)
+    assert again.exit_code == 2 and "already holds a run; pass --resume" in again.output
+    bad = CliRunner().invoke(train_main, [*args[:3], str(tmp_path / "other"), "--modalities", "vision,smell"])
+    assert bad.exit_code == 2 and "unknown modalities" in bad.output and "Traceback" not in bad.output
+
+
+def test_fine_tuning_starts_from_a_checkpoint(dataset, tmp_path):
+    train(_config(dataset, tmp_path / "base"))
+    tuned = train(_config(dataset, tmp_path / "tuned", init=str(tmp_path / "base" / "checkpoint"),
+                          connectors=("usb_a",), epochs=1))
+    assert tuned["policy_config_hash"] == json.loads(
+        (tmp_path / "base" / "summary.json").read_text())["policy_config_hash"]
+    with pytest.raises(TrainingError, match="trained with modalities"):
+        train(_config(dataset, tmp_path / "wrong", init=str(tmp_path / "base" / "checkpoint"), modalities=("vision",)))
+
+
+def test_two_gloo_ranks_stay_in_sync(dataset, tmp_path):
+    out = tmp_path / "ddp"
+    env = os.environ | {"OMP_NUM_THREADS": "1"}
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node=2", "--master_port=29517",
+           "-m", "cdp_train.cli", "--dataset", str(dataset), "--out", str(out), "--modalities", "force",
+           "--epochs", "2", "--batch-size", "4", "--max-batches", "2"]
+    subprocess.run(cmd, check=True, capture_output=True, env=env, timeout=300)
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["ranks"] == 2 and summary["ranks_in_sync"] is True and summary["steps"] == 4
+
+
+def test_runner_plans_a_chunk_every_n_action_steps_and_finishes_an_episode(dataset, tmp_path):
+    train(_config(dataset, tmp_path / "run"))
+    policy = load_policy(tmp_path / "run" / "checkpoint")
+    calls = []
+    original = policy.predict_action_chunk
+
+    def counting(batch, **kw):
+        calls.append({k: tuple(v.shape) for k, v in batch.items()})
+        return original(batch, **kw)
+
+    policy.predict_action_chunk = counting
+    env = InsertionEnv("te_mini_umnl_6", SimConfig())
+    result = run_episode(env, PolicyController(policy), seed=3)
+    assert result.termination_reason in ("success", "safety_xy", "force_limit", "timeout")
+    assert len(calls) == -(-result.steps // policy.config.n_action_steps)
+    assert calls[0]["observation.images.wrist"] == (1, 2, 3, 96, 96)
+    assert calls[0]["observation.images.tactile_left_reference"] == (1, 3, 48, 48)
+    again = run_episode(env, PolicyController(load_policy(tmp_path / "run" / "checkpoint")), seed=3)
+    assert (again.steps, again.termination_reason) == (result.steps, result.termination_reason)
+
+
+def test_policy_rollouts_are_recorded_like_demos(dataset, tmp_path):
+    from cdp_data.collect_cli import main as collect_main
+
+    train(_config(dataset, tmp_path / "run", epochs=1))
+    result = CliRunner().invoke(collect_main, ["--controller", f"policy:{tmp_path / 'run'}", "--episodes", "1",
+                                               "--connector", "usb_a", "--out", str(tmp_path / "rollouts")])
+    assert result.exit_code == 0, result.output
+    episode = read_episode(tmp_path / "rollouts" / "usb_a_s000000.mcap")
+    assert episode.metadata["controller"] == f"policy:{tmp_path / 'run'}"
+    assert len(episode.metadata["controller_config_hash"]) == 16
+    assert np.isfinite(episode.series["action"].values).all()
