@@ -89,8 +89,12 @@ def make_policy_controller(env, argument: str | None) -> PolicyController:
     if not argument:
         raise ValueError("give the checkpoint directory: policy:CHECKPOINT_DIR")
     path = Path(argument)
-    try:
-        policy = load_policy(path / "checkpoint" if (path / "checkpoint").is_dir() else path)
-    except CheckpointError as err:
-        raise ValueError(str(err)) from None
-    return PolicyController(policy, checkpoint=str(path))
+    if argument not in _LOADED:  # a worker records many episodes with the same policy
+        try:
+            _LOADED[argument] = load_policy(path / "checkpoint" if (path / "checkpoint").is_dir() else path)
+        except CheckpointError as err:
+            raise ValueError(str(err)) from None
+    return PolicyController(_LOADED[argument], checkpoint=str(path))
+
+
+_LOADED: dict[str, DiffusionPolicy] = {}

@@ -54,7 +54,9 @@ class StudyConfig:
 
 
 PRESETS = {
-    "full": StudyConfig(),
+    # Our demos are ~20 policy steps long (the paper's real ones ~25 s), so the paper's 10 epochs would be
+    # under a thousand gradient steps here; 20 epochs (~1900 steps) is the budget every policy gets.
+    "full": StudyConfig(epochs=20, finetune_epochs=30),
     # The same stages, tiny: the README's main job and a test run it.
     "quick": StudyConfig(out="runs/study_quick", results="runs/study_quick/results", demos_per_connector=3,
                          eval_episodes=2, finetune_demos=2, epochs=1, finetune_epochs=1, batch_size=16,
