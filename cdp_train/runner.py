@@ -36,8 +36,11 @@ def _as_recorded_jpeg(rgb: np.ndarray) -> np.ndarray:
 class PolicyController:
     name = "policy"
 
-    def __init__(self, policy: DiffusionPolicy, checkpoint: str = "", seed: int = 0):
+    def __init__(self, policy: DiffusionPolicy, checkpoint: str = "", seed: int = 0,
+                 zeroed: frozenset[str] = frozenset()):
         self.policy = policy.eval()
+        # Inputs replaced by zeros, for ablations: "force" (no wrench), "tactile" (no pad change).
+        self.zeroed = zeroed
         self.config = policy.config
         self.checkpoint = checkpoint
         self._generator = torch.Generator().manual_seed(seed)
@@ -58,7 +61,7 @@ class PolicyController:
             self._generator.manual_seed(int(info["seed"]))
 
     def _frame(self, obs: dict) -> dict[str, torch.Tensor]:
-        return {
+        frame = {
             "observation.images.wrist": _chw(_as_recorded_jpeg(obs["wrist_rgb"])),
             "observation.images.tactile_left": _chw(obs["tactile_left"]),
             "observation.images.tactile_right": _chw(obs["tactile_right"]),
@@ -66,6 +69,13 @@ class PolicyController:
             "observation.state": torch.from_numpy(np.concatenate([obs["tcp_pos"], obs["target_pos"]])
                                                   .astype(np.float32)),
         }
+        if "force" in self.zeroed:
+            frame["observation.wrench"] = torch.zeros(6)
+        if "tactile" in self.zeroed:  # the same as the first frame: o(t) - o(0) = 0
+            for side in ("left", "right"):
+                frame[f"observation.images.tactile_{side}"] = self._references[
+                    f"observation.images.tactile_{side}_reference"]
+        return frame
 
     def observation_batch(self) -> dict[str, torch.Tensor]:
         """The queued observations as a batch of one; the queue is padded with its oldest frame."""
@@ -85,16 +95,24 @@ class PolicyController:
 
 
 def make_policy_controller(env, argument: str | None) -> PolicyController:
-    """Controller factory registered as ``policy`` (``--controller policy:CHECKPOINT_DIR``)."""
+    """Controller factory registered as ``policy``: ``--controller policy:RUN_OR_CHECKPOINT_DIR``, or
+    ``policy:DIR?zero=force`` (or ``zero=force,tactile``) to run it with those inputs zeroed."""
     if not argument:
         raise ValueError("give the checkpoint directory: policy:CHECKPOINT_DIR")
-    path = Path(argument)
-    if argument not in _LOADED:  # a worker records many episodes with the same policy
+    location, _, query = argument.partition("?")
+    zeroed = frozenset()
+    if query:
+        key, _, value = query.partition("=")
+        zeroed = frozenset(v for v in value.split(",") if v)
+        if key != "zero" or not zeroed <= {"force", "tactile"}:
+            raise ValueError(f"unknown option '{query}' (use zero=force, zero=tactile or zero=force,tactile)")
+    path = Path(location)
+    if location not in _LOADED:  # a worker records many episodes with the same policy
         try:
-            _LOADED[argument] = load_policy(path / "checkpoint" if (path / "checkpoint").is_dir() else path)
+            _LOADED[location] = load_policy(path / "checkpoint" if (path / "checkpoint").is_dir() else path)
         except CheckpointError as err:
             raise ValueError(str(err)) from None
-    return PolicyController(_LOADED[argument], checkpoint=str(path))
+    return PolicyController(_LOADED[location], checkpoint=str(path), zeroed=zeroed)
 
 
 _LOADED: dict[str, DiffusionPolicy] = {}

@@ -7,6 +7,7 @@ Stages (each skipped when already done; every stage is itself resumable):
   eval       closed-loop episodes per connector and policy, seeds disjoint from training
   zero_shot  vision and ContactDP on the out-of-domain connectors
   finetune   ContactDP fine-tuned on a few demos of one unseen connector, evaluated again
+  force_ablation  the vision+force policy with its force input zeroed: do its actions and success change?
   results    the paper's tables with our numbers beside theirs, plots, summary.json
 """
 
@@ -32,7 +33,7 @@ POLICIES = {"vision": ("vision",), "vision+force": ("vision", "force"),
 CONTACTDP = "vision+force+tactile"
 EVAL_SEED = 100_000  # evaluation and fine-tuning seeds never meet the training demos' (0, 1, ...)
 FINETUNE_SEED = 200_000
-STAGES = ("demos", "dataset", "train", "eval", "zero_shot", "finetune", "results")
+STAGES = ("demos", "dataset", "train", "eval", "zero_shot", "finetune", "force_ablation", "results")
 
 
 @dataclass(frozen=True)
@@ -90,7 +91,7 @@ class Study:
 
     def run(self, stages: tuple[str, ...] = STAGES) -> dict:
         for stage in stages:
-            if self._done(stage):
+            if self._done(stage) and stage != "results":  # results are cheap and always rewritten
                 self.log(f"[{stage}] done already ({self.state['stages'][stage]['wall_s']} s), skipped")
                 continue
             self.log(f"[{stage}] running")
@@ -176,12 +177,44 @@ class Study:
         evaluated = self._evaluate(self.root / "finetune" / "policy", self.root / "finetune" / "eval", (connector,))
         return {"train": trained, "eval": evaluated}
 
+    def stage_force_ablation(self) -> dict:
+        policy = self.root / "policies" / "vision+force"
+        evaluated = self._collect(self.root / "ablation" / "vision+force_zero_force", IN_DOMAIN,
+                                  self.cfg.eval_episodes, EVAL_SEED, f"policy:{policy}?zero=force")
+        return {"eval": evaluated, "action_change": action_change_without_force(policy, self.root / "dataset")}
+
     def stage_results(self) -> dict:
         from cdp_train.study_results import write_results
 
         wall = {s: v["wall_s"] for s, v in self.state.get("stages", {}).items()}
-        write_results(self.root, Path(self.cfg.results), self.cfg, wall, _environment(), self.log)
+        write_results(self.root, Path(self.cfg.results), self.cfg, wall, _environment(), self.log,
+                      state_facts=self.state.get("stages", {}))
         return {}
+
+
+def action_change_without_force(policy_dir: Path, dataset: Path, windows: int = 256) -> dict:
+    """How much zeroing the wrench changes a policy's predicted actions on demo windows, with the same
+    diffusion noise: mean |Δa| over the mean |a|, overall and in the contact phases."""
+    import numpy as np
+    import torch
+
+    from cdp_data.dataset import WindowDataset
+    from cdp_train.checkpoint import load_policy
+
+    policy = load_policy(policy_dir / "checkpoint")
+    data = WindowDataset(dataset, policy.config.n_obs_steps, policy.config.horizon, image_features=[
+        "observation.images.wrist"])
+    picks = np.random.default_rng(0).choice(len(data), size=min(windows, len(data)), replace=False)
+    batch = torch.utils.data.default_collate([data[int(i)] for i in picks])
+    contact = np.isin(data._phase[data.obs_index[picks, -1]], ["alignment", "insertion"])
+    actions = []
+    for wrench in (batch["observation.wrench"], torch.zeros_like(batch["observation.wrench"])):
+        obs = {k: v for k, v in batch.items() if k.startswith("observation.")} | {"observation.wrench": wrench}
+        actions.append(policy.predict_action_chunk(obs, generator=torch.Generator().manual_seed(0)))
+    diff = (actions[0] - actions[1]).abs().mean(dim=(1, 2)).numpy()
+    scale = float(actions[0].abs().mean())
+    return {"relative_change": float(diff.mean() / scale), "relative_change_in_contact":
+            float(diff[contact].mean() / scale) if contact.any() else None, "windows": int(len(picks))}
 
 
 @contextmanager

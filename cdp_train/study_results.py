@@ -79,16 +79,20 @@ def _rate(g: GroupMetrics) -> float | None:
 
 
 def write_results(root: Path, results: Path, cfg, wall_s: dict, environment: dict,
-                  log: Callable[[str], None] = print) -> dict:
+                  log: Callable[[str], None] = print, state_facts: dict | None = None) -> dict:
     from cdp_train.study import CONTACTDP, IN_DOMAIN, OUT_OF_DOMAIN, POLICIES
 
     results.mkdir(parents=True, exist_ok=True)
+    state_facts = state_facts or {}
     runs = _Runs(root)
     for name in POLICIES:
         runs.load(f"eval/{name}", root / "eval" / name)
     for name in ("vision", CONTACTDP):
         runs.load(f"zero_shot/{name}", root / "zero_shot" / name)
     runs.load("finetune", root / "finetune" / "eval")
+    ablation_dir = root / "ablation" / "vision+force_zero_force"
+    if ablation_dir.is_dir():
+        runs.load("ablation/vision+force_zero_force", ablation_dir)
 
     tables: list[tuple[str, Table]] = []
     # Table I (the paper's tab:comparison): overall in-domain.
@@ -133,6 +137,18 @@ def write_results(root: Path, results: Path, cfg, wall_s: dict, environment: dic
              if r.table == "III"]
     tables.append(("table4_finetune", Table(f"{connector}: zero-shot and after fine-tuning ContactDP",
                                              ["demos", *METRIC_HEADERS], rows)))
+    if "ablation/vision+force_zero_force" in runs.metrics:
+        rows = []
+        for name in [*IN_DOMAIN, None]:
+            chosen = [name] if name else IN_DOMAIN
+            rows.append([name or "all in-domain", format_rate(runs.group("eval/vision+force", chosen)),
+                         format_rate(runs.group("ablation/vision+force_zero_force", chosen))])
+        change = state_facts.get("force_ablation", {}).get("action_change", {})
+        note = (f"Zeroing the wrench changes the predicted actions by {100 * change['relative_change']:.1f} % of "
+                f"their mean magnitude ({100 * change['relative_change_in_contact']:.1f} % in contact phases)"
+                if change.get("relative_change_in_contact") is not None else "")
+        tables.append(("force_ablation", Table("The vision+force policy with its force input zeroed",
+                                                ["connector", "V+F", "V+F, wrench zeroed"], rows, note)))
     # Where and why episodes failed.
     rows = []
     for label, counter in runs.failed_phase.items():
@@ -156,6 +172,11 @@ def write_results(root: Path, results: Path, cfg, wall_s: dict, environment: dic
                      "after": _rate(after)},
         "wall_time_s": wall_s,
     }
+    if "ablation/vision+force_zero_force" in runs.metrics:
+        summary["force_ablation"] = {
+            "vision+force": _rate(runs.group("eval/vision+force", IN_DOMAIN)),
+            "vision+force, wrench zeroed": _rate(runs.group("ablation/vision+force_zero_force", IN_DOMAIN)),
+            **state_facts.get("force_ablation", {}).get("action_change", {})}
     (results / "summary.json").write_text(json.dumps(summary, indent=2))
     (results / "run_info.json").write_text(json.dumps({"environment": environment, "study": asdict(cfg),
                                                        "seeds": _seeds(cfg), "wall_time_s": wall_s}, indent=2))

@@ -24,14 +24,16 @@ def test_quick_study_runs_every_stage_resumes_and_feeds_the_notebook(tmp_path, m
     assert set(summary["in_domain"]["vision"]) == {"te_mini_umnl_6", "te_umnl_15", "te_mini_umnl_4", "overall"}
     assert set(summary["zero_shot"]) == {"te_micro_mnl_6_black", "molex_6", "usb_a"}
     assert summary["finetune"]["connector"] == "molex_6" and summary["finetune"]["demos"] == 1
+    assert summary["force_ablation"]["relative_change"] > 0  # the V+F policy reads its wrench input
     assert set(summary["wall_time_s"]) >= {"demos", "dataset", "train", "eval", "zero_shot", "finetune"}
     for name in ("tables.md", "table1_overall.csv", "table2_ablation.csv", "table3_zero_shot.csv",
-                 "table4_finetune.csv", "run_info.json", "report/report.html"):
+                 "table4_finetune.csv", "force_ablation.csv", "run_info.json", "report/report.html"):
         assert (results / name).is_file(), name
     assert "paper: ContactDP" in (results / "tables.md").read_text()
     again = []
     Study(cfg, log=again.append).run()
-    assert all("done already" in line for line in again)  # a rerun skips finished stages
+    skipped = [line for line in again if "done already" in line]
+    assert len(skipped) == len(STAGES) - 1  # a rerun skips finished stages and rewrites the results
 
     monkeypatch.setenv("CDP_RESULTS", str(results))
     notebook = nbformat.read(NOTEBOOK, as_version=4)
