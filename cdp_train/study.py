@@ -56,8 +56,9 @@ class StudyConfig:
 
 PRESETS = {
     # Our demos are ~20 policy steps long (the paper's real ones ~25 s), so the paper's 10 epochs would be
-    # under a thousand gradient steps here; 20 epochs (~1900 steps) is the budget every policy gets.
-    "full": StudyConfig(epochs=20, finetune_epochs=30),
+    # under a thousand gradient steps here; 20 epochs (~1640 steps) is the budget every policy gets, at a
+    # 3e-4 learning rate (measured on V+F+T: validation loss 0.081 against 0.102 at the preset's 1e-4).
+    "full": StudyConfig(out="runs/study_lr3e-4", epochs=20, finetune_epochs=30, policy_overrides=(("lr", 3e-4),)),
     # The same stages, tiny: the README's main job and a test run it.
     "quick": StudyConfig(out="runs/study_quick", results="runs/study_quick/results", demos_per_connector=3,
                          eval_episodes=2, finetune_demos=2, epochs=1, finetune_epochs=1, batch_size=16,
