@@ -16,6 +16,7 @@ from typing import Any, ClassVar, Literal
 MODALITIES = frozenset({"vision", "force", "tactile", "state"})
 WRENCH_DIM = 6  # (fx, fy, fz) in N, (tx, ty, tz) in N·m
 TIMESTEP_SPACINGS = ("linspace", "leading", "trailing")
+PREDICTION_TYPES = ("epsilon", "sample")  # what the denoiser regresses: the added noise, or the clean actions
 PRESETS = ("paper", "cpu")
 
 Normalization = Literal["mean_std", "min_max"]
@@ -156,7 +157,7 @@ class PolicyConfig:
         need(1 <= self.num_inference_steps <= self.num_train_timesteps,
              "num_inference_steps must be in 1..num_train_timesteps")
         need(self.timestep_spacing in TIMESTEP_SPACINGS, f"timestep_spacing must be one of {TIMESTEP_SPACINGS}")
-        need(self.prediction_type == "epsilon", "only prediction_type='epsilon' is supported")
+        need(self.prediction_type in PREDICTION_TYPES, f"prediction_type must be one of {PREDICTION_TYPES}")
         need(0.0 < self.ema_max_decay < 1.0, "ema_max_decay must be in (0, 1)")
         need(self.lr > 0 and self.weight_decay >= 0 and self.lr_warmup_steps >= 0, "bad optimizer settings")
 

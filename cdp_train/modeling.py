@@ -443,7 +443,8 @@ class DiffusionPolicy(nn.Module):
         return self.obs_encoder(self._normalized_inputs(batch), augment)
 
     def compute_loss(self, batch: Batch) -> Tensor:
-        """Epsilon-prediction MSE at a random diffusion step; random crops when in train mode."""
+        """Denoising MSE at a random diffusion step (on the noise or the clean actions, as configured);
+        random crops when in train mode."""
         cfg = self.config
         actions = _require(batch, "action", (cfg.horizon, cfg.action_dim))
         target = self.normalizer.normalize("action", actions)
@@ -451,7 +452,7 @@ class DiffusionPolicy(nn.Module):
         noise = torch.randn_like(target)
         t = torch.randint(0, cfg.num_train_timesteps, (target.shape[0],), device=target.device)
         noisy = self.noise_scheduler.add_noise(target, noise, t)
-        return F.mse_loss(self.unet(noisy, t, cond), noise)
+        return F.mse_loss(self.unet(noisy, t, cond), noise if cfg.prediction_type == "epsilon" else target)
 
     def denoise(self, global_cond: Tensor, noise: Tensor, unet: Callable[..., Tensor] | None = None) -> Tensor:
         """DDIM from `noise` (B, H, A) to normalised actions, the condition encoded once for all steps."""

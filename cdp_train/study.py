@@ -51,18 +51,27 @@ class StudyConfig:
     seed: int = 0
     workers: int = 2
     finetune_connector: str = "molex_6"
+    finetune_lr: float | None = None  # None: the trained policy's own learning rate
     policy_overrides: tuple[tuple[str, object], ...] = ()  # PolicyConfig fields over the preset's
 
 
+# Measured on the vision-only policy, 20 epochs, 20 closed-loop TE 6-pos episodes (seeds 100000-):
+#   lr 3e-4 (vs the preset's 1e-4): validation loss 0.081 against 0.102 (V+F+T), success about doubled;
+#   predicting the clean action chunk instead of the noise: success 0.30 -> 0.60, the failures by
+#   leaving the safety box gone. With 2 DDIM steps an epsilon model's x0 estimate carries its noise error
+#   straight into the actions (0.54 mm RMS lateral error where the demos' increments are ~0.3 mm).
+STUDY_POLICY = (("lr", 3e-4), ("prediction_type", "sample"))
+
 PRESETS = {
     # Our demos are ~20 policy steps long (the paper's real ones ~25 s), so the paper's 10 epochs would be
-    # under a thousand gradient steps here; 20 epochs (~1640 steps) is the budget every policy gets, at a
-    # 3e-4 learning rate (measured on V+F+T: validation loss 0.081 against 0.102 at the preset's 1e-4).
-    "full": StudyConfig(out="runs/study_lr3e-4", epochs=20, finetune_epochs=30, policy_overrides=(("lr", 3e-4),)),
+    # under a thousand gradient steps here; 80 epochs (~6600 steps) is the budget every policy gets. The
+    # fine-tune runs at a sixth of the learning rate: at the full rate 10 demos wiped out what it knew.
+    "full": StudyConfig(out="runs/study_v3", epochs=80, finetune_epochs=60, finetune_lr=5e-5,
+                        policy_overrides=STUDY_POLICY),
     # The same stages, tiny: the README's main job and a test run it.
     "quick": StudyConfig(out="runs/study_quick", results="runs/study_quick/results", demos_per_connector=3,
-                         eval_episodes=2, finetune_demos=2, epochs=1, finetune_epochs=1, batch_size=16,
-                         max_batches_per_epoch=4),
+                         eval_episodes=2, finetune_demos=2, epochs=1, finetune_epochs=1, finetune_lr=5e-5,
+                         batch_size=16, max_batches_per_epoch=4, policy_overrides=STUDY_POLICY),
 }
 
 
@@ -147,7 +156,8 @@ class Study:
         cfg = TrainConfig(dataset=str(dataset), out=str(out), modalities=tuple(modalities), preset=self.cfg.preset,
                           epochs=epochs, batch_size=self.cfg.batch_size, seed=self.cfg.seed, init=init,
                           connectors=connectors, max_batches_per_epoch=self.cfg.max_batches_per_epoch,
-                          policy_overrides=() if init else self.cfg.policy_overrides)
+                          policy_overrides=() if init else self.cfg.policy_overrides,
+                          lr=self.cfg.finetune_lr if init else None)
         summary = train(cfg, progress)
         return {"final_train_loss": summary["final_train_loss"], "final_val_loss": summary["final_val_loss"],
                 "steps": summary["steps"], "wall_s": round(time.perf_counter() - start, 1)}

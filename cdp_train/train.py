@@ -49,6 +49,7 @@ class TrainConfig:
     connectors: tuple[str, ...] | None = None
     max_batches_per_epoch: int | None = None  # for quick runs
     policy_overrides: tuple[tuple[str, object], ...] = ()
+    lr: float | None = None  # the optimizer's peak learning rate, if not the policy config's (e.g. to fine-tune)
 
 
 def split_episodes(manifest: dict, val_fraction: float, seed: int) -> tuple[list[int], list[int]]:
@@ -67,10 +68,10 @@ def policy_stats(manifest: dict) -> dict:
 def resolve_policy_config(cfg: TrainConfig, manifest: dict) -> PolicyConfig:
     features = manifest["features"]
     overrides: dict = {"modalities": frozenset(cfg.modalities), **dict(cfg.policy_overrides)}
-    base = PolicyConfig.preset(cfg.preset)
     if "vision" in cfg.modalities:
         h, w = features[WRIST]["shape"][:2]
-        crop = tuple(min(c, s) for c, s in zip(base.wrist_crop_shape, (h, w), strict=True))
+        wanted = dict(cfg.policy_overrides).get("wrist_crop_shape", PolicyConfig.preset(cfg.preset).wrist_crop_shape)
+        crop = tuple(min(c, s) for c, s in zip(wanted, (h, w), strict=True))
         overrides |= {"wrist_image_shape": (h, w), "wrist_crop_shape": crop}
     if "tactile" in cfg.modalities:
         overrides["tactile_image_shape"] = tuple(features[TACTILE[0]]["shape"][:2])
@@ -214,8 +215,9 @@ def train(cfg: TrainConfig, progress=None) -> dict:
     total_steps = batches_per_epoch * cfg.epochs
     # Warm-up is at most a tenth of the run: the preset's 500 steps would swallow a short fine-tune.
     warmup = min(policy_config.lr_warmup_steps, max(total_steps // 10, 1))
-    optimizer = make_optimizer(model, dataclasses.replace(policy_config, lr_warmup_steps=warmup))
-    schedule = make_lr_schedule(optimizer, dataclasses.replace(policy_config, lr_warmup_steps=warmup), total_steps)
+    optimizer_config = dataclasses.replace(policy_config, lr_warmup_steps=warmup, lr=cfg.lr or policy_config.lr)
+    optimizer = make_optimizer(model, optimizer_config)
+    schedule = make_lr_schedule(optimizer, optimizer_config, total_steps)
     ema = make_ema(model)
     loss_of = _LossModule(model)
     if ddp.world > 1:  # gradients are averaged across ranks during backward
