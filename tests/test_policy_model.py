@@ -211,6 +211,34 @@ def test_vision_force_actions_follow_the_wrench(trained_vf, data):
     assert (torch.sign(actions[:, :, 0].mean(1)) == fx_sign).float().mean() >= 0.8  # chance: 0.5
 
 
+def test_clean_action_prediction_learns_the_chunk_and_samples_it_in_two_steps(data):
+    """prediction_type='sample': the U-Net regresses the clean (normalised) chunk; DDIM's two steps then land
+    close to the demos' ramp rather than carrying a noise estimate's error into the actions."""
+    torch.manual_seed(0)
+    cfg = tiny({"vision", "force"}, lr=1e-2, prediction_type="sample")
+    policy = DiffusionPolicy(cfg, stats_of(data))
+    batch = only(data, cfg)
+    policy.train()
+    torch.manual_seed(1)
+    noisy_target = policy.normalizer.normalize("action", batch["action"])
+    assert torch.isclose(policy.compute_loss(batch), _loss_against(policy, batch, noisy_target), rtol=1e-5)
+    train(policy, batch, steps=500, batch_size=64)
+    obs = {k: v[:32] for k, v in batch.items() if k != "action"}
+    error = (_actions(policy, obs) - batch["action"][:32]).abs().mean() / ACTION_M
+    assert error < 0.15, error  # of the 1 mm scale; the chunk's mean |x| is 0.55 mm
+
+
+def _loss_against(policy: DiffusionPolicy, batch, target: torch.Tensor) -> torch.Tensor:
+    """compute_loss's draw (same seed) scored against `target`: which quantity the U-Net is asked for."""
+    torch.manual_seed(1)
+    cfg = policy.config
+    cond = policy.encode_observations(batch, augment=True)
+    noise = torch.randn_like(target)
+    t = torch.randint(0, cfg.num_train_timesteps, (target.shape[0],))
+    prediction = policy.unet(policy.noise_scheduler.add_noise(target, noise, t), t, cond)
+    return torch.nn.functional.mse_loss(prediction, target)
+
+
 def test_checkpoint_round_trips_model_and_ema_weights(trained_vf, data, tmp_path):
     policy, ema, _, _ = trained_vf
     save_checkpoint(tmp_path / "ckpt", policy, ema, extra={"epoch": 3})

@@ -87,12 +87,22 @@ def test_cli_trains_the_cpu_preset_and_refuses_to_overwrite(dataset, tmp_path):
     assert bad.exit_code == 2 and "unknown modalities" in bad.output and "Traceback" not in bad.output
 
 
+def test_policy_overrides_reach_the_wrist_crop(dataset, tmp_path):
+    train(_config(dataset, tmp_path / "run", epochs=1, max_batches_per_epoch=1, modalities=("vision",),
+                  policy_overrides=(*TINY, ("wrist_crop_shape", (80, 80)))))
+    assert json.loads((tmp_path / "run" / "policy_config.json").read_text())["wrist_crop_shape"] == [80, 80]
+
+
 def test_fine_tuning_starts_from_a_checkpoint(dataset, tmp_path):
     train(_config(dataset, tmp_path / "base"))
     tuned = train(_config(dataset, tmp_path / "tuned", init=str(tmp_path / "base" / "checkpoint"),
                           connectors=("usb_a",), epochs=1))
     assert tuned["policy_config_hash"] == json.loads(
         (tmp_path / "base" / "summary.json").read_text())["policy_config_hash"]
+    train(_config(dataset, tmp_path / "slow", init=str(tmp_path / "base" / "checkpoint"), connectors=("usb_a",),
+                  lr=1e-6))
+    lr_after_first_epoch = float((tmp_path / "slow" / "losses.csv").read_text().splitlines()[1].split(",")[4])
+    assert 0 < lr_after_first_epoch <= 1e-6  # mid-cosine; the checkpoint's own peak is 1e-4
     with pytest.raises(TrainingError, match="trained with modalities"):
         train(_config(dataset, tmp_path / "wrong", init=str(tmp_path / "base" / "checkpoint"), modalities=("vision",)))
 
