@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+import json
 import os
 import sys
 import time
@@ -10,7 +12,7 @@ from pathlib import Path
 import click
 
 from cdp_train.checkpoint import CheckpointError
-from cdp_train.configuration import MODALITIES, PRESETS, PolicyConfigError
+from cdp_train.configuration import MODALITIES, PRESETS, PolicyConfig, PolicyConfigError
 from cdp_train.train import TrainConfig, TrainingError, train
 
 
@@ -52,9 +54,15 @@ class _Progress:
 @click.option("--connectors", default=None, help="Train on these connectors only (comma-separated).")
 @click.option("--workers", default=0, show_default=True, type=click.IntRange(min=0), help="DataLoader workers.")
 @click.option("--max-batches", default=None, type=click.IntRange(min=1), help="Cap batches per epoch (quick runs).")
+@click.option("--set", "settings", multiple=True, metavar="FIELD=VALUE",
+              help="Override a PolicyConfig field of the preset, the value as JSON or a bare word (repeatable), "
+                   "e.g. --set prediction_type=sample --set lr=3e-4 (the study's settings).")
+@click.option("--lr", default=None, type=click.FloatRange(min=0, min_open=True),
+              help="Peak learning rate of this run (e.g. lower for fine-tuning with --init).")
 def main(dataset: Path, modalities: str, preset: str, epochs: int, batch_size: int, seed: int, out: Path,
          resume: bool, init: Path | None, vision_weights: Path | None, tactile_weights: Path | None,
-         connectors: str | None, workers: int, max_batches: int | None) -> None:
+         connectors: str | None, workers: int, max_batches: int | None, settings: tuple[str, ...],
+         lr: float | None) -> None:
     """Train a diffusion policy; launch with torchrun for several ranks (DDP, gloo on CPU, NCCL on GPU)."""
     if (out / "train_state" / "progress.json").exists() and not resume:
         _fail(f"{out} already holds a run; pass --resume to continue it or choose another --out")
@@ -64,7 +72,8 @@ def main(dataset: Path, modalities: str, preset: str, epochs: int, batch_size: i
         preset=preset, epochs=epochs, batch_size=batch_size, seed=seed, num_workers=workers,
         init=str(init_dir) if init_dir else None, vision_weights=str(vision_weights) if vision_weights else None,
         tactile_weights=str(tactile_weights) if tactile_weights else None,
-        connectors=tuple(connectors.split(",")) if connectors else None, max_batches_per_epoch=max_batches)
+        connectors=tuple(connectors.split(",")) if connectors else None, max_batches_per_epoch=max_batches,
+        policy_overrides=tuple(_policy_setting(s) for s in settings), lr=lr)
     try:
         summary = train(cfg, progress=_Progress())
     except (TrainingError, CheckpointError, PolicyConfigError) as err:
@@ -75,6 +84,17 @@ def main(dataset: Path, modalities: str, preset: str, epochs: int, batch_size: i
                    f"{summary['val_episodes']} held out); train loss {summary['final_train_loss']:.4f}"
                    + (f", val loss {summary['final_val_loss']:.4f}" if summary["final_val_loss"] is not None else "")
                    + f" -> {out}")
+
+
+def _policy_setting(text: str) -> tuple[str, object]:
+    name, sep, value = (part.strip() for part in text.partition("="))
+    if not sep or name not in {f.name for f in dataclasses.fields(PolicyConfig)}:
+        _fail(f"--set {text}: expected FIELD=VALUE with a PolicyConfig field")
+    try:
+        parsed = json.loads(value)
+    except json.JSONDecodeError:
+        parsed = value  # a bare word: a string field such as prediction_type=sample
+    return name, tuple(parsed) if isinstance(parsed, list) else parsed
 
 
 if __name__ == "__main__":

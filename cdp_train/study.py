@@ -65,7 +65,7 @@ STUDY_POLICY = (("lr", 3e-4), ("prediction_type", "sample"))
 PRESETS = {
     # Our demos are ~20 policy steps long (the paper's real ones ~25 s), so the paper's 10 epochs would be
     # under a thousand gradient steps here; 80 epochs (~6600 steps) is the budget every policy gets. The
-    # fine-tune runs at a sixth of the learning rate: at the full rate 10 demos wiped out what it knew.
+    # fine-tune runs at a sixth of the learning rate (at the full rate Molex success fell 0.14 -> 0.02).
     "full": StudyConfig(out="runs/study_v3", epochs=80, finetune_epochs=60, finetune_lr=5e-5,
                         policy_overrides=STUDY_POLICY),
     # The same stages, tiny: the README's main job and a test run it.

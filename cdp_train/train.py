@@ -157,7 +157,7 @@ def _plot_losses(history: list[dict], path: Path) -> None:
     ax.plot(epochs, [h["train_loss"] for h in history], marker="o", label="train")
     if any(h["val_loss"] is not None for h in history):
         ax.plot(epochs, [h["val_loss"] for h in history], marker="s", label="validation (EMA)")
-    ax.set(xlabel="epoch", ylabel="noise-prediction MSE", yscale="log", title="training loss")
+    ax.set(xlabel="epoch", ylabel="denoising MSE", yscale="log", title="training loss")
     ax.legend()
     fig.tight_layout()
     fig.savefig(path, dpi=120)

@@ -85,6 +85,14 @@ def test_cli_trains_the_cpu_preset_and_refuses_to_overwrite(dataset, tmp_path):
     assert again.exit_code == 2 and "already holds a run; pass --resume" in again.output
     bad = CliRunner().invoke(train_main, [*args[:3], str(tmp_path / "other"), "--modalities", "vision,smell"])
     assert bad.exit_code == 2 and "unknown modalities" in bad.output and "Traceback" not in bad.output
+    tuned = CliRunner().invoke(train_main, [*args[:3], str(tmp_path / "sample"), *args[4:], "--set",
+                                            "prediction_type=sample", "--set", "wrist_crop_shape=[80, 80]"])
+    assert tuned.exit_code == 0, tuned.output
+    written = json.loads((tmp_path / "sample" / "policy_config.json").read_text())
+    assert written["prediction_type"] == "sample" and written["wrist_crop_shape"] == [80, 80]
+    for setting, message in (("smell=1", "PolicyConfig field"), ("prediction_type=velocity", "prediction_type")):
+        refused = CliRunner().invoke(train_main, [*args[:3], str(tmp_path / "x"), *args[4:], "--set", setting])
+        assert refused.exit_code == 2 and message in refused.output and "Traceback" not in refused.output
 
 
 def test_policy_overrides_reach_the_wrist_crop(dataset, tmp_path):
