@@ -52,7 +52,13 @@ class StudyConfig:
     workers: int = 2
     finetune_connector: str = "molex_6"
     finetune_lr: float | None = None  # None: the trained policy's own learning rate
+    # Which weights of a training run are evaluated: "last" epoch, or "best" validation loss (early stopping).
+    checkpoint: str = "last"
     policy_overrides: tuple[tuple[str, object], ...] = ()  # PolicyConfig fields over the preset's
+
+    def __post_init__(self) -> None:
+        if self.checkpoint not in ("last", "best"):
+            raise ValueError(f"checkpoint must be 'last' or 'best', not {self.checkpoint!r}")
 
 
 # Measured on the vision-only policy, 20 epochs, 20 closed-loop TE 6-pos episodes (seeds 100000-):
@@ -83,9 +89,9 @@ class Study:
         self.root.mkdir(parents=True, exist_ok=True)
         self._state_path = self.root / "stages.json"
         self.state = json.loads(self._state_path.read_text()) if self._state_path.is_file() else {}
-        settings = json.loads(json.dumps(dataclasses.asdict(cfg)))
+        settings = _jsonable(cfg)
         saved = self.state.get("config")
-        if saved and saved != settings:
+        if saved and {**_jsonable(StudyConfig()), **saved} != settings:  # fields added later count as defaults
             raise ValueError(f"{self._state_path}: this study was started with other settings; use another --out")
         self.state["config"] = settings
 
@@ -166,8 +172,19 @@ class Study:
         return {name: self._train(name, modalities, self.root / "dataset", self.root / "policies" / name,
                                   self.cfg.epochs) for name, modalities in POLICIES.items()}
 
-    def _evaluate(self, policy_dir: Path, out: Path, connectors) -> dict:
-        return self._collect(out, connectors, self.cfg.eval_episodes, EVAL_SEED, f"policy:{policy_dir}")
+    def _weights(self, run: Path) -> Path:
+        """The checkpoint of a training run that the study evaluates and fine-tunes from."""
+        from cdp_train.train import BEST_CHECKPOINT
+
+        best = run / BEST_CHECKPOINT
+        if self.cfg.checkpoint == "best" and best.is_dir():
+            return best
+        if self.cfg.checkpoint == "best":
+            self.log(f"  {run}: no validation split, so no best checkpoint; using the last epoch's")
+        return run / "checkpoint"
+
+    def _evaluate(self, run: Path, out: Path, connectors) -> dict:
+        return self._collect(out, connectors, self.cfg.eval_episodes, EVAL_SEED, f"policy:{self._weights(run)}")
 
     def stage_eval(self) -> dict:
         return {name: self._evaluate(self.root / "policies" / name, self.root / "eval" / name, IN_DOMAIN)
@@ -184,12 +201,12 @@ class Study:
         self._segment(demos, self.root / "finetune" / "dataset")
         trained = self._train("finetune", POLICIES[CONTACTDP], self.root / "finetune" / "dataset",
                               self.root / "finetune" / "policy", self.cfg.finetune_epochs,
-                              init=str(self.root / "policies" / CONTACTDP / "checkpoint"))
+                              init=str(self._weights(self.root / "policies" / CONTACTDP)))
         evaluated = self._evaluate(self.root / "finetune" / "policy", self.root / "finetune" / "eval", (connector,))
         return {"train": trained, "eval": evaluated}
 
     def stage_force_ablation(self) -> dict:
-        policy = self.root / "policies" / "vision+force"
+        policy = self._weights(self.root / "policies" / "vision+force")
         evaluated = self._collect(self.root / "ablation" / "vision+force_zero_force", IN_DOMAIN,
                                   self.cfg.eval_episodes, EVAL_SEED, f"policy:{policy}?zero=force")
         return {"eval": evaluated, "action_change": action_change_without_force(policy, self.root / "dataset")}
@@ -203,7 +220,7 @@ class Study:
         return {}
 
 
-def action_change_without_force(policy_dir: Path, dataset: Path, windows: int = 256) -> dict:
+def action_change_without_force(checkpoint: Path, dataset: Path, windows: int = 256) -> dict:
     """How much zeroing the wrench changes a policy's predicted actions on demo windows, with the same
     diffusion noise: mean |Δa| over the mean |a|, overall and in the contact phases."""
     import numpy as np
@@ -212,7 +229,7 @@ def action_change_without_force(policy_dir: Path, dataset: Path, windows: int = 
     from cdp_data.dataset import WindowDataset
     from cdp_train.checkpoint import load_policy
 
-    policy = load_policy(policy_dir / "checkpoint")
+    policy = load_policy(checkpoint)
     data = WindowDataset(dataset, policy.config.n_obs_steps, policy.config.horizon, image_features=[
         "observation.images.wrist"])
     picks = np.random.default_rng(0).choice(len(data), size=min(windows, len(data)), replace=False)
@@ -226,6 +243,10 @@ def action_change_without_force(policy_dir: Path, dataset: Path, windows: int = 
     scale = float(actions[0].abs().mean())
     return {"relative_change": float(diff.mean() / scale), "relative_change_in_contact":
             float(diff[contact].mean() / scale) if contact.any() else None, "windows": int(len(picks))}
+
+
+def _jsonable(cfg: StudyConfig) -> dict:
+    return json.loads(json.dumps(dataclasses.asdict(cfg)))
 
 
 @contextmanager

@@ -2,7 +2,8 @@
 episodes, a checkpoint per epoch, exact resume, and data-parallel ranks through ``torchrun``.
 
 A run directory holds ``train_config.json`` (the resolved settings), ``policy_config.json``,
-``losses.csv`` / ``losses.png``, ``checkpoint/`` (the latest policy, loadable by the runner) and
+``losses.csv`` / ``losses.png``, ``checkpoint/`` (the latest policy, loadable by the runner),
+``best_checkpoint/`` (the epoch of lowest validation loss, when there is a validation split) and
 ``train_state/`` (optimizer, LR schedule, EMA, RNG, epoch) for ``--resume``.
 """
 
@@ -26,6 +27,8 @@ from cdp_data.shards import TACTILE, WRIST, load_manifest
 from cdp_train.checkpoint import load_backbone_weights, load_policy, read_checkpoint_config, save_checkpoint
 from cdp_train.configuration import PolicyConfig
 from cdp_train.modeling import DiffusionPolicy, make_ema, make_lr_schedule, make_optimizer
+
+BEST_CHECKPOINT = "best_checkpoint"  # the epoch with the lowest validation loss (EMA weights), beside the last
 
 
 class TrainingError(ValueError):
@@ -299,17 +302,25 @@ class _LossModule(torch.nn.Module):
         return self.policy.compute_loss(batch)
 
 
-def _write_epoch(out: Path, model, ema, epoch: int, step: int, optimizer, schedule, history: list[dict]) -> None:
-    checkpoint = out / "checkpoint"
-    tmp = out / ".checkpoint.tmp"
-    save_checkpoint(tmp, model, ema, extra={"epoch": epoch, "step": step})
-    if checkpoint.exists():
-        os.replace(checkpoint, out / ".checkpoint.old")
-    os.replace(tmp, checkpoint)
-    if (out / ".checkpoint.old").exists():
-        import shutil
+def _replace_checkpoint(checkpoint: Path, model, ema, extra: dict) -> None:
+    """Write a checkpoint directory beside the old one, then swap: a crash leaves one of them whole."""
+    import shutil
 
-        shutil.rmtree(out / ".checkpoint.old")
+    tmp, old = checkpoint.with_name(f".{checkpoint.name}.tmp"), checkpoint.with_name(f".{checkpoint.name}.old")
+    save_checkpoint(tmp, model, ema, extra=extra)
+    if checkpoint.exists():
+        os.replace(checkpoint, old)
+    os.replace(tmp, checkpoint)
+    if old.exists():
+        shutil.rmtree(old)
+
+
+def _write_epoch(out: Path, model, ema, epoch: int, step: int, optimizer, schedule, history: list[dict]) -> None:
+    extra = {"epoch": epoch, "step": step, "val_loss": history[-1]["val_loss"]}
+    _replace_checkpoint(out / "checkpoint", model, ema, extra)
+    val_losses = [h["val_loss"] for h in history if h["val_loss"] is not None]
+    if val_losses and history[-1]["val_loss"] == min(val_losses):
+        _replace_checkpoint(out / BEST_CHECKPOINT, model, ema, extra)
     _save_train_state(out / "train_state", epoch, step, optimizer, schedule, ema, history)
     with (out / "losses.csv").open("w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=list(history[0]))

@@ -3,6 +3,7 @@ import json
 from pathlib import Path
 
 import nbformat
+import pytest
 from nbclient import NotebookClient
 
 from cdp_train.study import PRESETS, STAGES, Study
@@ -14,10 +15,16 @@ NOTEBOOK = Path(__file__).parents[1] / "notebooks" / "study_results.ipynb"
 def test_quick_study_runs_every_stage_resumes_and_feeds_the_notebook(tmp_path, monkeypatch):
     cfg = dataclasses.replace(PRESETS["quick"], out=str(tmp_path / "study"), results=str(tmp_path / "results"),
                               demos_per_connector=2, eval_episodes=1, finetune_demos=1, max_batches_per_epoch=1,
-                              batch_size=4, workers=1, policy_overrides=TINY)
+                              batch_size=4, workers=1, policy_overrides=TINY, checkpoint="best")
     lines = []
     state = Study(cfg, log=lines.append).run()
     assert all(state["stages"][s]["done"] for s in STAGES)
+    # Early stopping: the in-domain policies are evaluated at their best validation epoch; the one-demo
+    # fine-tune has no validation split and says it falls back to its last epoch.
+    controllers = {json.loads((tmp_path / "study" / "eval" / name / "index.json").read_text())["episodes"][0]
+                   ["controller"] for name in ("vision", "vision+force+tactile")}
+    assert all(c.endswith("/best_checkpoint") for c in controllers), controllers
+    assert any("no validation split" in line and "finetune" in line for line in lines)
     results = tmp_path / "results"
     summary = json.loads((results / "summary.json").read_text())
     assert set(summary["in_domain"]) == {"vision", "vision+force", "vision+force+tactile"}
@@ -34,6 +41,8 @@ def test_quick_study_runs_every_stage_resumes_and_feeds_the_notebook(tmp_path, m
     Study(cfg, log=again.append).run()
     skipped = [line for line in again if "done already" in line]
     assert len(skipped) == len(STAGES) - 1  # a rerun skips finished stages and rewrites the results
+    with pytest.raises(ValueError, match="other settings"):
+        Study(dataclasses.replace(cfg, eval_episodes=3))
 
     monkeypatch.setenv("CDP_RESULTS", str(results))
     notebook = nbformat.read(NOTEBOOK, as_version=4)

@@ -50,6 +50,11 @@ def test_training_writes_a_run_directory(dataset, tmp_path):
         assert (run / name).is_file(), name
     assert summary["steps"] == 6 and summary["val_episodes"] == 1 and summary["final_val_loss"] is not None
     assert len((run / "losses.csv").read_text().splitlines()) == 3
+    rows = [line.split(",") for line in (run / "losses.csv").read_text().splitlines()[1:]]
+    best_epoch = int(min(rows, key=lambda r: float(r[3]))[0])
+    best = json.loads((run / "best_checkpoint" / "config.json").read_text())["extra"]
+    assert best["epoch"] == best_epoch and (run / "best_checkpoint" / "ema.safetensors").is_file()
+    load_policy(run / "best_checkpoint")
 
 
 def test_resume_after_a_kill_gives_the_uninterrupted_result(dataset, tmp_path):
