@@ -59,6 +59,10 @@ class PolicyConfig:
     wrench_window: int = 0  # extra high-rate F/T samples before the newest obs step; 0 = none
     force_mlp_dims: tuple[int, ...] = (256, 256)
     wrench_normalization: Normalization = "mean_std"
+    # Training-time Gaussian noise on the contact inputs (0 = off), against memorising episodes by them:
+    # on the normalised wrench, and on the tactile difference images (in [0, 1] intensity units).
+    wrench_augment_std: float = 0.0
+    tactile_augment_std: float = 0.0
 
     # Optional proprioceptive state -> MLP.
     state_dim: int = 0
@@ -141,6 +145,7 @@ class PolicyConfig:
         need(self.tactile_group_channels >= 1 and self.tactile_width % self.tactile_group_channels == 0,
              "tactile_width must be a multiple of tactile_group_channels")
         need(self.wrench_window >= 0, "wrench_window must be >= 0")
+        need(min(self.wrench_augment_std, self.tactile_augment_std) >= 0, "augmentation noise must be >= 0")
         need(len(self.force_mlp_dims) >= 1 and min(self.force_mlp_dims) >= 1, "force_mlp_dims must be positive")
         need(len(self.state_mlp_dims) >= 1 and min(self.state_mlp_dims) >= 1, "state_mlp_dims must be positive")
         need("state" not in self.modalities or self.state_dim >= 1, "modality 'state' needs state_dim >= 1")

@@ -206,6 +206,10 @@ def mlp(in_dim: int, dims: Sequence[int]) -> nn.Sequential:
     return nn.Sequential(*layers)
 
 
+def _jitter(x: Tensor, std: float, augment: bool) -> Tensor:
+    return x + std * torch.randn_like(x) if augment and std > 0 else x
+
+
 class ObservationEncoder(nn.Module):
     """All enabled modalities -> one global conditioning vector (B, out_dim). Wrench/state come normalised."""
 
@@ -244,7 +248,7 @@ class ObservationEncoder(nn.Module):
                 key = f"observation.images.tactile_{finger}"
                 frames = _require(batch, key, feature_shapes[key])[:, -k:]
                 ref = _require(batch, f"{key}_reference", feature_shapes[f"{key}_reference"])
-                diffs.append((frames - ref.unsqueeze(1)).flatten(0, 1))
+                diffs.append(_jitter((frames - ref.unsqueeze(1)).flatten(0, 1), cfg.tactile_augment_std, augment))
             b = diffs[0].shape[0] // k
             feats.append(self.tactile(diffs).reshape(b, -1))
         if self.force is not None:
@@ -253,7 +257,7 @@ class ObservationEncoder(nn.Module):
             if cfg.wrench_window:
                 key = "observation.wrench_window"
                 wrench.append(_require(batch, key, feature_shapes[key]))
-            feats.append(self.force(torch.cat(wrench, dim=1).flatten(1)))
+            feats.append(self.force(_jitter(torch.cat(wrench, dim=1).flatten(1), cfg.wrench_augment_std, augment)))
         if self.state is not None:
             key = "observation.state"
             feats.append(self.state(_require(batch, key, feature_shapes[key]).flatten(1)))

@@ -171,6 +171,20 @@ def test_tactile_input_is_the_change_since_the_episode_first_frame(data):
     assert (_actions(policy, obs) - _actions(policy, touched)).abs().max() > 1e-2 * ACTION_M
 
 
+def test_contact_input_noise_applies_in_training_only(data):
+    torch.manual_seed(0)
+    cfg = tiny({"force", "tactile"}, wrench_augment_std=0.5, tactile_augment_std=0.05)
+    policy = DiffusionPolicy(cfg, stats_of(data))
+    batch = only(data, cfg)
+    encode = policy.encode_observations
+    assert torch.equal(encode(batch, augment=False), encode(batch, augment=False))
+    assert not torch.allclose(encode(batch, augment=True), encode(batch, augment=True))
+    quiet = DiffusionPolicy(dataclasses.replace(cfg, wrench_augment_std=0.0, tactile_augment_std=0.0), stats_of(data))
+    assert torch.equal(quiet.encode_observations(batch, augment=True), quiet.encode_observations(batch, augment=True))
+    with pytest.raises(PolicyConfigError, match="augmentation"):
+        tiny({"force"}, wrench_augment_std=-1.0)
+
+
 def test_wrist_crop_is_random_per_image_in_training_and_central_in_eval():
     images = torch.arange(2 * 3 * 10 * 10, dtype=torch.float32).view(2, 3, 10, 10).repeat(16, 1, 1, 1)
     assert torch.equal(crop_images(images, (6, 6), random=False), images[:, :, 2:8, 2:8])
