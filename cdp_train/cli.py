@@ -94,7 +94,7 @@ def _policy_setting(text: str) -> tuple[str, object]:
         parsed = json.loads(value)
     except json.JSONDecodeError:
         parsed = value  # a bare word: a string field such as prediction_type=sample
-    return name, tuple(parsed) if isinstance(parsed, list) else parsed
+    return name, parsed  # PolicyConfig turns JSON lists into its tuples
 
 
 if __name__ == "__main__":

@@ -176,10 +176,9 @@ class Study:
         """The checkpoint of a training run that the study evaluates and fine-tunes from."""
         from cdp_train.train import BEST_CHECKPOINT
 
-        best = run / BEST_CHECKPOINT
-        if self.cfg.checkpoint == "best" and best.is_dir():
-            return best
         if self.cfg.checkpoint == "best":
+            if (run / BEST_CHECKPOINT).is_dir():
+                return run / BEST_CHECKPOINT
             self.log(f"  {run}: no validation split, so no best checkpoint; using the last epoch's")
         return run / "checkpoint"
 

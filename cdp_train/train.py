@@ -13,6 +13,7 @@ import csv
 import dataclasses
 import json
 import os
+import shutil
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -73,7 +74,7 @@ def resolve_policy_config(cfg: TrainConfig, manifest: dict) -> PolicyConfig:
     overrides: dict = {"modalities": frozenset(cfg.modalities), **dict(cfg.policy_overrides)}
     if "vision" in cfg.modalities:
         h, w = features[WRIST]["shape"][:2]
-        wanted = dict(cfg.policy_overrides).get("wrist_crop_shape", PolicyConfig.preset(cfg.preset).wrist_crop_shape)
+        wanted = overrides.get("wrist_crop_shape", PolicyConfig.preset(cfg.preset).wrist_crop_shape)
         crop = tuple(min(c, s) for c, s in zip(wanted, (h, w), strict=True))
         overrides |= {"wrist_image_shape": (h, w), "wrist_crop_shape": crop}
     if "tactile" in cfg.modalities:
@@ -304,8 +305,6 @@ class _LossModule(torch.nn.Module):
 
 def _replace_checkpoint(checkpoint: Path, model, ema, extra: dict) -> None:
     """Write a checkpoint directory beside the old one, then swap: a crash leaves one of them whole."""
-    import shutil
-
     tmp, old = checkpoint.with_name(f".{checkpoint.name}.tmp"), checkpoint.with_name(f".{checkpoint.name}.old")
     save_checkpoint(tmp, model, ema, extra=extra)
     if checkpoint.exists():
