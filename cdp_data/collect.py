@@ -96,7 +96,8 @@ def record_episode(job: Job, out: Path, cfg: SimConfig) -> dict:
     description = controller.describe()
     recorder = EpisodeRecorder(out / job.filename, controller=job.controller,
                                controller_config_hash=description["config_hash"],
-                               thresholds=description.get("thresholds"))
+                               thresholds=description.get("thresholds"),
+                               controller_config=description.get("config"))
     try:
         result = run_episode(env, controller, job.seed, observers=[recorder])
     except BaseException:

@@ -33,11 +33,13 @@ class EpisodeRecorder:
     increments and (for the demonstrator) the phase; episode facts go into a metadata record."""
 
     def __init__(self, path: str | Path, controller: str, controller_config_hash: str = "",
-                 thresholds: dict | None = None, flush_interval_s: float = 1.0):
+                 thresholds: dict | None = None, controller_config: dict | None = None,
+                 flush_interval_s: float = 1.0):
         self.writer = EpisodeWriter(path, flush_interval_s=flush_interval_s)
         self.controller = controller
         self.controller_config_hash = controller_config_hash
         self.thresholds = thresholds or {}
+        self.controller_config = controller_config or {}
         self._reset_info: dict = {}
 
     def on_reset(self, obs: dict, info: dict) -> None:
@@ -84,6 +86,7 @@ class EpisodeRecorder:
             "termination_reason": result.termination_reason,
             "duration_s": f"{result.duration_s:.4f}",
             "thresholds": self.thresholds,
+            "controller_config": self.controller_config,
             # z_th of the paper's insertion phase: the TCP height at which this plug is fully mated.
             "mated_tcp_z_m": info.get("privileged", {}).get("mated_tcp_z_m"),
             "sim_config": dataclass_to_dict(sim_config),

@@ -25,10 +25,14 @@ class PhysicsConfig:
     solimp: tuple[float, float, float] = (0.95, 0.99, 0.0005)
     impratio: float = 10.0
     friction: float = 0.3  # plug–socket sliding friction (nylon on nylon)
+    # In-hand rotational compliance of the grasp, about the pad normal: how far contact tilts the plug.
+    grasp_tilt_stiffness_nm_per_rad: float = 2.0
 
     def __post_init__(self) -> None:
         if self.dt_s <= 0 or self.solref_timeconst_s < 2 * self.dt_s:
             raise ValueError("physics: need dt_s > 0 and solref_timeconst_s >= 2 * dt_s")
+        if self.grasp_tilt_stiffness_nm_per_rad <= 0:
+            raise ValueError("physics: grasp_tilt_stiffness_nm_per_rad must be > 0")
 
 
 @dataclass(frozen=True)

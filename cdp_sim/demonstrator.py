@@ -3,6 +3,11 @@
 It sees the same observation a policy does, plus the privileged aligned pose (x*, y*) and mated
 height from ``info["privileged"]`` — the "known errors" the paper's data collection relies on — and
 emits the same (dx, dy, dz) increments a policy would, with the phase it is in.
+
+With ``perturbation_std_m`` > 0 it collects DART-style demonstrations (Laskey et al., 2017): the
+increment sent to the robot carries lateral Gaussian noise, while the recorded action stays the
+expert's own. The demos then visit the off-path states a learned policy drifts into, each labelled
+with the expert's correction from there.
 """
 
 from __future__ import annotations
@@ -36,12 +41,18 @@ class DemonstratorConfig:
     mated_margin_m: float = 0.0005  # z_th: insertion is done when z_r < mated height + this
     # The thresholds act on the median Fz of the wrench samples in this window before each step.
     force_filter_window_s: float = 0.006
+    perturbation_std_m: float = 0.0  # lateral noise on the executed increment, per axis and step, before insertion
+
+    def __post_init__(self) -> None:
+        if self.perturbation_std_m < 0:
+            raise ValueError("demonstrator: perturbation_std_m must be >= 0")
 
 
 @dataclass
 class DemonstratorStep:
-    action: np.ndarray
+    action: np.ndarray  # what is recorded: the controller's own decision
     phase: str
+    executed: np.ndarray | None = None  # what the robot is sent, where that differs (an injected perturbation)
 
 
 class ScriptedDemonstrator:
@@ -61,9 +72,11 @@ class ScriptedDemonstrator:
         self.phase = PHASES[0]
         self._aligned_xy = np.zeros(2)
         self._mated_z = 0.0
+        self._noise = np.random.default_rng(0)
 
     def reset(self, obs: dict, info: dict) -> None:
         self.phase = "approach"
+        self._noise = np.random.default_rng([int(info.get("seed") or 0), 7919])  # the same seed, the same episode
         self._aligned_xy = np.asarray(info["privileged"]["aligned_tcp_xy_m"], dtype=float)
         self._mated_z = float(info["privileged"]["mated_tcp_z_m"])
 
@@ -75,6 +88,15 @@ class ScriptedDemonstrator:
         return float(np.median(info["wrench_samples"][recent, 2]))
 
     def act(self, obs: dict, info: dict) -> DemonstratorStep:
+        step = self._decide(obs, info)
+        # Not once inserting: inside the socket mouth the walls, not the servo, hold the plug laterally,
+        # and noise there only presses it into them.
+        if self.cfg.perturbation_std_m > 0 and step.phase != "insertion":
+            step.executed = step.action.copy()
+            step.executed[:2] += self._noise.normal(0.0, self.cfg.perturbation_std_m, 2)
+        return step
+
+    def _decide(self, obs: dict, info: dict) -> DemonstratorStep:
         c = self.cfg
         fz = self._filtered_fz(obs, info)
         tcp = obs["tcp_pos"].astype(float)
@@ -101,7 +123,16 @@ class ScriptedDemonstrator:
 
 
 def make_scripted_controller(env, argument: str | None) -> ScriptedDemonstrator:
-    """Controller factory registered as ``scripted`` (see ``cdp_data.controllers``)."""
-    if argument:
-        raise ValueError(f"the scripted controller takes no argument, got '{argument}'")
-    return ScriptedDemonstrator(env.cfg.controller)
+    """Controller factory registered as ``scripted`` (see ``cdp_data.controllers``). The argument,
+    if any, overrides ``DemonstratorConfig`` fields: ``scripted:perturbation_std_m=0.0003,align_gain=0.4``."""
+    overrides = {}
+    fields = [f.name for f in dataclasses.fields(DemonstratorConfig)]
+    for item in filter(None, (argument or "").split(",")):
+        name, sep, value = item.partition("=")
+        if not sep or name not in fields:
+            raise ValueError(f"expected FIELD=NUMBER with FIELD one of {', '.join(fields)}, got '{item}'")
+        try:
+            overrides[name] = float(value)
+        except ValueError:
+            raise ValueError(f"'{name}' needs a number, got '{value}'") from None
+    return ScriptedDemonstrator(env.cfg.controller, DemonstratorConfig(**overrides))

@@ -1,7 +1,8 @@
 """Running one episode: an env, a controller (scripted demonstrator or policy) and optional observers.
 
-Anything with ``reset(obs, info)`` and ``act(obs, info) -> step`` (``step.action``, ``step.phase``)
-drives the env; observers (a recorder) see every transition.
+Anything with ``reset(obs, info)`` and ``act(obs, info) -> step`` (``step.action``, ``step.phase`` and
+``step.executed``, the increment sent instead of ``action`` where they differ) drives the env;
+observers (a recorder) see every transition.
 """
 
 from __future__ import annotations
@@ -72,7 +73,8 @@ def run_episode(env: InsertionEnv, controller: EpisodeController, seed: int,
     while True:
         decision = controller.act(obs, info)
         action = np.asarray(decision.action, dtype=np.float32)
-        next_obs, _, terminated, truncated, next_info = env.step(action)
+        executed = action if decision.executed is None else np.asarray(decision.executed, dtype=np.float32)
+        next_obs, _, terminated, truncated, next_info = env.step(executed)
         step = Transition(obs, info, action, decision.phase, next_obs, next_info)
         for observer in observers:
             observer.on_step(step)

@@ -28,9 +28,8 @@ VISUAL_BITS = 'contype="0" conaffinity="0"'
 FLOOR_GAP_M = 0.5 * MM  # socket floor sits this far below full mating depth
 PLUG_MASS_KG = 0.005
 GRIPPER_MASS_KG = 0.3
-TILT_STIFFNESS_NM_PER_RAD = 2.0  # in-hand rotational compliance of the grasp
 TILT_DAMPING_NMS_PER_RAD = 0.02
-# Raises the tilt joint's effective inertia so a 2 Nm/rad spring on a 5 g plug stays stable at dt = 1 ms.
+# Raises the tilt joint's effective inertia so a stiff (2 Nm/rad) grasp on a 5 g plug stays stable at dt = 1 ms.
 TILT_ARMATURE_KG_M2 = 5e-5
 
 
@@ -229,7 +228,7 @@ def _gripper_xml(spec: ConnectorSpec, cfg: SimConfig, layout: SceneLayout) -> st
         {chr(10).join('        ' + p for p in parts)}
         <body name="plug" pos="{_f(*tip)}" gravcomp="1">
           <joint name="plug_tilt" type="hinge" axis="0 1 0" pos="0 0 {-tip[2]:.6g}"
-                 stiffness="{TILT_STIFFNESS_NM_PER_RAD}" damping="{TILT_DAMPING_NMS_PER_RAD}"
+                 stiffness="{cfg.physics.grasp_tilt_stiffness_nm_per_rad:.6g}" damping="{TILT_DAMPING_NMS_PER_RAD}"
                  armature="{TILT_ARMATURE_KG_M2}"/>
           <inertial pos="0 0 {H / 2:.6g}" mass="{PLUG_MASS_KG}" diaginertia="2e-7 2e-7 2e-7"/>
           {plug}

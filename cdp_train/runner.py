@@ -37,11 +37,16 @@ class PolicyController:
     name = "policy"
 
     def __init__(self, policy: DiffusionPolicy, checkpoint: str = "", seed: int = 0,
-                 zeroed: frozenset[str] = frozenset()):
+                 zeroed: frozenset[str] = frozenset(), action_steps: int | None = None):
         self.policy = policy.eval()
         # Inputs replaced by zeros, for ablations: "force" (no wrench), "tactile" (no pad change).
         self.zeroed = zeroed
         self.config = policy.config
+        # Steps executed per chunk before re-planning; fewer reacts sooner to contact.
+        self.action_steps = self.config.n_action_steps if action_steps is None else action_steps
+        if not 1 <= self.action_steps <= self.config.horizon - self.config.n_obs_steps + 1:
+            raise ValueError(f"action_steps must be in 1..{self.config.horizon - self.config.n_obs_steps + 1}, "
+                             f"got {self.action_steps}")
         self.checkpoint = checkpoint
         self._generator = torch.Generator().manual_seed(seed)
         self._observations: deque = deque(maxlen=self.config.n_obs_steps)
@@ -50,7 +55,8 @@ class PolicyController:
 
     def describe(self) -> dict:
         return {"controller": self.name, "config_hash": self.config.config_hash(), "thresholds": {},
-                "checkpoint": self.checkpoint}
+                "checkpoint": self.checkpoint, "config": {"action_steps": self.action_steps,
+                                                          "zeroed": sorted(self.zeroed)}}
 
     def reset(self, obs: dict, info: dict) -> None:
         self._observations.clear()
@@ -90,29 +96,34 @@ class PolicyController:
         if not self._actions:
             chunk = self.policy.predict_action_chunk(self.observation_batch(), generator=self._generator)[0]
             start = self.config.n_obs_steps - 1
-            self._actions.extend(chunk[start:start + self.config.n_action_steps].numpy())
+            self._actions.extend(chunk[start:start + self.action_steps].numpy())
         return DemonstratorStep(np.asarray(self._actions.popleft(), dtype=np.float64), "policy")
 
 
 def make_policy_controller(env, argument: str | None) -> PolicyController:
-    """Controller factory registered as ``policy``: ``--controller policy:RUN_OR_CHECKPOINT_DIR``, or
-    ``policy:DIR?zero=force`` (or ``zero=force,tactile``) to run it with those inputs zeroed."""
+    """Controller factory registered as ``policy``: ``--controller policy:RUN_OR_CHECKPOINT_DIR``, with
+    options after a ``?``, joined by ``&``: ``zero=force`` (or ``zero=force,tactile``) runs it with those
+    inputs zeroed, ``action_steps=N`` executes N steps of each chunk instead of the config's."""
     if not argument:
         raise ValueError("give the checkpoint directory: policy:CHECKPOINT_DIR")
     location, _, query = argument.partition("?")
-    zeroed = frozenset()
-    if query:
-        key, _, value = query.partition("=")
-        zeroed = frozenset(v for v in value.split(",") if v)
-        if key != "zero" or not zeroed <= {"force", "tactile"}:
-            raise ValueError(f"unknown option '{query}' (use zero=force, zero=tactile or zero=force,tactile)")
+    zeroed, action_steps = frozenset(), None
+    for option in filter(None, query.split("&")):
+        key, _, value = option.partition("=")
+        if key == "zero" and (zeroed := frozenset(v for v in value.split(",") if v)) <= {"force", "tactile"}:
+            continue
+        if key == "action_steps" and value.isdigit():
+            action_steps = int(value)
+            continue
+        raise ValueError(f"unknown option '{option}' (use zero=force, zero=tactile, zero=force,tactile "
+                         f"or action_steps=N)")
     path = Path(location)
     if location not in _LOADED:  # a worker records many episodes with the same policy
         try:
             _LOADED[location] = load_policy(path / "checkpoint" if (path / "checkpoint").is_dir() else path)
         except CheckpointError as err:
             raise ValueError(str(err)) from None
-    return PolicyController(_LOADED[location], checkpoint=str(path), zeroed=zeroed)
+    return PolicyController(_LOADED[location], checkpoint=str(path), zeroed=zeroed, action_steps=action_steps)
 
 
 _LOADED: dict[str, DiffusionPolicy] = {}

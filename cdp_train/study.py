@@ -8,6 +8,7 @@ Stages (each skipped when already done; every stage is itself resumable):
   zero_shot  vision and ContactDP on the out-of-domain connectors
   finetune   ContactDP fine-tuned on a few demos of one unseen connector, evaluated again
   force_ablation  the vision+force policy with its force input zeroed: do its actions and success change?
+  replanning  every policy executing the paper's 8 steps of each chunk before re-planning, against the study's
   results    the paper's tables with our numbers beside theirs, plots, summary.json
 """
 
@@ -33,7 +34,8 @@ POLICIES = {"vision": ("vision",), "vision+force": ("vision", "force"),
 CONTACTDP = "vision+force+tactile"
 EVAL_SEED = 100_000  # evaluation and fine-tuning seeds never meet the training demos' (0, 1, ...)
 FINETUNE_SEED = 200_000
-STAGES = ("demos", "dataset", "train", "eval", "zero_shot", "finetune", "force_ablation", "results")
+STAGES = ("demos", "dataset", "train", "eval", "zero_shot", "finetune", "force_ablation", "replanning", "results")
+PAPER_ACTION_STEPS = 8
 
 
 @dataclass(frozen=True)
@@ -52,6 +54,11 @@ class StudyConfig:
     workers: int = 2
     finetune_connector: str = "molex_6"
     finetune_lr: float | None = None  # None: the trained policy's own learning rate
+    # In-domain demos per connector replayed beside the new connector's while fine-tuning, so the
+    # policy is not pulled wholly onto a handful of episodes; 0 fine-tunes on the new demos alone.
+    finetune_replay_demos: int = 0
+    # Lateral noise on the demonstrator's executed increments (DART); the recorded actions stay clean.
+    demo_perturbation_std_m: float = 0.0
     # Which weights of a training run are evaluated: "last" epoch, or "best" validation loss (early stopping).
     checkpoint: str = "last"
     policy_overrides: tuple[tuple[str, object], ...] = ()  # PolicyConfig fields over the preset's
@@ -60,24 +67,50 @@ class StudyConfig:
         if self.checkpoint not in ("last", "best"):
             raise ValueError(f"checkpoint must be 'last' or 'best', not {self.checkpoint!r}")
 
+    @property
+    def action_steps(self) -> int:
+        """Steps the study's policies execute of each chunk before re-planning."""
+        from cdp_train.configuration import PolicyConfig
+
+        return int(dict(self.policy_overrides).get("n_action_steps", PolicyConfig.preset(self.preset).n_action_steps))
+
+    @property
+    def demonstrator(self) -> str:
+        """The controller spec the demos are collected with."""
+        if self.demo_perturbation_std_m > 0:
+            return f"scripted:perturbation_std_m={self.demo_perturbation_std_m}"
+        return "scripted"
+
 
 # Measured on the vision-only policy, 20 epochs, 20 closed-loop TE 6-pos episodes (seeds 100000-):
 #   lr 3e-4 (vs the preset's 1e-4): validation loss 0.081 against 0.102 (V+F+T), success about doubled;
 #   predicting the clean action chunk instead of the noise: success 0.30 -> 0.60, the failures by
 #   leaving the safety box gone. With 2 DDIM steps an epsilon model's x0 estimate carries its noise error
 #   straight into the actions (0.54 mm RMS lateral error where the demos' increments are ~0.3 mm).
-STUDY_POLICY = (("lr", 3e-4), ("prediction_type", "sample"))
+# Measured on vision+force, TE 15-pos, 100 demos, 40 epochs, 40 closed-loop episodes: re-planning after
+#   every step instead of the paper's 8 lifts success 0.30 -> 0.90 (4 steps: 0.50, 2: 0.63). Our episodes
+#   are ~20 policy steps, so an 8-step chunk runs blind through a third of one; the vision-only policy,
+#   which cannot react to contact anyway, stays at 0.45-0.55 either way.
+STUDY_POLICY = (("lr", 3e-4), ("prediction_type", "sample"), ("n_action_steps", 1))
+# Same setting: DART demos (0.3 mm lateral noise before insertion) 0.90 -> 0.95 at 1 step, 0.63 -> 0.75 at 2;
+# the demonstrator still succeeds on 90/90 and its peak Fz is unchanged (5.5 N).
+DEMO_PERTURBATION_STD_M = 0.0003
 
 PRESETS = {
     # Our demos are ~20 policy steps long (the paper's real ones ~25 s), so the paper's 10 epochs would be
-    # under a thousand gradient steps here; 80 epochs (~6600 steps) is the budget every policy gets. The
+    # under a thousand gradient steps here; 60 epochs (~6000 steps) is the budget every policy gets. The
     # fine-tune runs at a sixth of the learning rate (at the full rate Molex success fell 0.14 -> 0.02).
-    "full": StudyConfig(out="runs/study_v3", epochs=80, finetune_epochs=60, finetune_lr=5e-5,
+    # Fine-tuning replays 10 in-domain demos per connector beside the 10 new ones: measured with the previous
+    # study's ContactDP (re-planning every step) on 50 Molex episodes, 1.00 zero-shot -> 0.92 fine-tuned on
+    # the Molex demos alone, 0.98 with the replay.
+    "full": StudyConfig(out="runs/study_v4", epochs=60, finetune_epochs=60, finetune_lr=5e-5,
+                        finetune_replay_demos=10, demo_perturbation_std_m=DEMO_PERTURBATION_STD_M,
                         policy_overrides=STUDY_POLICY),
     # The same stages, tiny: the README's main job and a test run it.
     "quick": StudyConfig(out="runs/study_quick", results="runs/study_quick/results", demos_per_connector=3,
                          eval_episodes=2, finetune_demos=2, epochs=1, finetune_epochs=1, finetune_lr=5e-5,
-                         batch_size=16, max_batches_per_epoch=4, policy_overrides=STUDY_POLICY),
+                         batch_size=16, max_batches_per_epoch=4, demo_perturbation_std_m=DEMO_PERTURBATION_STD_M,
+                         policy_overrides=STUDY_POLICY),
 }
 
 
@@ -118,7 +151,7 @@ class Study:
         return self.state
 
     # ---------------------------------------------------------------- stages
-    def _collect(self, out: Path, connectors, episodes: int, seed: int, controller: str = "scripted") -> dict:
+    def _collect(self, out: Path, connectors, episodes: int, seed: int, controller: str) -> dict:
         from cdp_data.collect import RunIndex, pending_jobs, plan_jobs, run_jobs
 
         out.mkdir(parents=True, exist_ok=True)
@@ -134,19 +167,20 @@ class Study:
         return {"episodes": len(rows), "successes": sum(r["success"] for r in rows)}
 
     def stage_demos(self) -> dict:
-        return self._collect(self.root / "demos", IN_DOMAIN, self.cfg.demos_per_connector, self.cfg.seed)
+        return self._collect(self.root / "demos", IN_DOMAIN, self.cfg.demos_per_connector, self.cfg.seed,
+                             self.cfg.demonstrator)
 
-    def _segment(self, runs: Path, dataset: Path) -> dict:
-        from cdp_data.segment_cli import episode_files, segment_into
+    def _segment(self, files: list[Path], dataset: Path) -> dict:
+        from cdp_data.segment_cli import segment_into
         from cdp_data.shards import TACTILE, WRIST, ShardWriter
 
-        summary = segment_into(ShardWriter(dataset, 10.0, [WRIST, *TACTILE]), episode_files((runs,)), check=True)
+        summary = segment_into(ShardWriter(dataset, 10.0, [WRIST, *TACTILE]), files, check=True)
         agree = sum(c.agrees for c in summary.checks)
         return {"episodes": summary.added + summary.already, "skipped": summary.skipped,
                 "boundary_agreement": f"{agree}/{len(summary.checks)}"}
 
     def stage_dataset(self) -> dict:
-        return self._segment(self.root / "demos", self.root / "dataset")
+        return self._segment(sorted((self.root / "demos").glob("*.mcap")), self.root / "dataset")
 
     def _train(self, name: str, modalities, dataset: Path, out: Path, epochs: int, init: str | None = None,
                connectors=None) -> dict:
@@ -196,8 +230,10 @@ class Study:
     def stage_finetune(self) -> dict:
         connector = self.cfg.finetune_connector
         demos = self.root / "finetune" / "demos"
-        self._collect(demos, (connector,), self.cfg.finetune_demos, FINETUNE_SEED)
-        self._segment(demos, self.root / "finetune" / "dataset")
+        self._collect(demos, (connector,), self.cfg.finetune_demos, FINETUNE_SEED, self.cfg.demonstrator)
+        replayed = [path for c in IN_DOMAIN
+                    for path in sorted((self.root / "demos").glob(f"{c}_s*.mcap"))[:self.cfg.finetune_replay_demos]]
+        self._segment(sorted(demos.glob("*.mcap")) + replayed, self.root / "finetune" / "dataset")
         trained = self._train("finetune", POLICIES[CONTACTDP], self.root / "finetune" / "dataset",
                               self.root / "finetune" / "policy", self.cfg.finetune_epochs,
                               init=str(self._weights(self.root / "policies" / CONTACTDP)))
@@ -209,6 +245,14 @@ class Study:
         evaluated = self._collect(self.root / "ablation" / "vision+force_zero_force", IN_DOMAIN,
                                   self.cfg.eval_episodes, EVAL_SEED, f"policy:{policy}?zero=force")
         return {"eval": evaluated, "action_change": action_change_without_force(policy, self.root / "dataset")}
+
+    def stage_replanning(self) -> dict:
+        if self.cfg.action_steps == PAPER_ACTION_STEPS:
+            self.log(f"  the study's policies already execute {PAPER_ACTION_STEPS} steps per chunk: nothing to compare")
+            return {}
+        return {name: self._collect(self.root / "replanning" / name, IN_DOMAIN, self.cfg.eval_episodes, EVAL_SEED,
+                                    f"policy:{self._weights(self.root / 'policies' / name)}"
+                                    f"?action_steps={PAPER_ACTION_STEPS}") for name in POLICIES}
 
     def stage_results(self) -> dict:
         from cdp_train.study_results import write_results

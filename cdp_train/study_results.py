@@ -80,7 +80,7 @@ def _rate(g: GroupMetrics) -> float | None:
 
 def write_results(root: Path, results: Path, cfg, wall_s: dict, environment: dict,
                   log: Callable[[str], None] = print, state_facts: dict | None = None) -> dict:
-    from cdp_train.study import CONTACTDP, IN_DOMAIN, OUT_OF_DOMAIN, POLICIES
+    from cdp_train.study import CONTACTDP, IN_DOMAIN, OUT_OF_DOMAIN, PAPER_ACTION_STEPS, POLICIES
 
     results.mkdir(parents=True, exist_ok=True)
     state_facts = state_facts or {}
@@ -93,6 +93,9 @@ def write_results(root: Path, results: Path, cfg, wall_s: dict, environment: dic
     ablation_dir = root / "ablation" / "vision+force_zero_force"
     if ablation_dir.is_dir():
         runs.load("ablation/vision+force_zero_force", ablation_dir)
+    replanned = [name for name in POLICIES if (root / "replanning" / name).is_dir()]
+    for name in replanned:
+        runs.load(f"replanning/{name}", root / "replanning" / name)
 
     tables: list[tuple[str, Table]] = []
     # Table I (the paper's tab:comparison): overall in-domain.
@@ -149,6 +152,17 @@ def write_results(root: Path, results: Path, cfg, wall_s: dict, environment: dic
                 if change.get("relative_change_in_contact") is not None else "")
         tables.append(("force_ablation", Table("The vision+force policy with its force input zeroed",
                                                 ["connector", "V+F", "V+F, wrench zeroed"], rows, note)))
+    if replanned:
+        steps = cfg.action_steps
+        header = ["connector"] + [f"{LABELS[n]}, {k} step{'s' * (k > 1)}" for n in replanned
+                                  for k in (steps, PAPER_ACTION_STEPS)]
+        rows = []
+        for name in [*IN_DOMAIN, None]:
+            chosen = [name] if name else IN_DOMAIN
+            rows.append([name or "all in-domain", *[format_rate(runs.group(f"{run}/{n}", chosen)) for n in replanned
+                                                    for run in ("eval", "replanning")]])
+        tables.append(("replanning", Table("Success by steps executed per action chunk before re-planning "
+                                           f"(the study's {steps}, the paper's {PAPER_ACTION_STEPS})", header, rows)))
     # Where and why episodes failed.
     rows = []
     for label, counter in runs.failed_phase.items():
@@ -177,6 +191,10 @@ def write_results(root: Path, results: Path, cfg, wall_s: dict, environment: dic
             "vision+force": _rate(runs.group("eval/vision+force", IN_DOMAIN)),
             "vision+force, wrench zeroed": _rate(runs.group("ablation/vision+force_zero_force", IN_DOMAIN)),
             **state_facts.get("force_ablation", {}).get("action_change", {})}
+    if replanned:
+        summary["replanning"] = {name: {str(steps): _rate(runs.group(f"eval/{name}", IN_DOMAIN)),
+                                        str(PAPER_ACTION_STEPS): _rate(runs.group(f"replanning/{name}", IN_DOMAIN))}
+                                 for name in replanned}
     (results / "summary.json").write_text(json.dumps(summary, indent=2))
     (results / "run_info.json").write_text(json.dumps({"environment": environment, "study": asdict(cfg),
                                                        "seeds": _seeds(cfg), "wall_time_s": wall_s}, indent=2))

@@ -6,7 +6,7 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 from cdp_sim.connectors import load_connector
-from cdp_sim.demonstrator import PHASES, ScriptedDemonstrator
+from cdp_sim.demonstrator import PHASES, ScriptedDemonstrator, make_scripted_controller
 from cdp_sim.env import InsertionEnv
 from cdp_sim.rollout import run_episode
 from tests.conftest import still_config
@@ -117,6 +117,43 @@ def test_same_seed_gives_identical_observations():
         for key in fa:
             np.testing.assert_array_equal(fa[key], fb[key], err_msg=key)
     assert not np.array_equal(a[0]["wrist_rgb"], c[0]["wrist_rgb"])
+
+
+def test_perturbed_demonstrator_records_its_own_action_and_still_inserts():
+    """DART-style demos: the robot is sent a laterally perturbed increment, the recording keeps the
+    expert's; the perturbation is drawn from the episode seed and stops once the plug is inserting."""
+    env = InsertionEnv("te_mini_umnl_6")
+
+    class Sent:
+        def on_reset(self, obs, info):
+            self.applied = []
+
+        def on_step(self, step):
+            self.applied.append((step.action, step.phase, step.next_info["applied_action"]))
+
+    runs = []
+    for seed in (3, 3):
+        sent = Sent()
+        result = run_episode(env, make_scripted_controller(env, "perturbation_std_m=0.0003"), seed, [sent])
+        runs.append((result, sent.applied))
+    env.close()
+    (result, applied), (_, again) = runs
+    assert result.success, result.termination_reason
+    lateral_gap = np.array([np.abs(sent[:2] - recorded[:2]).max() for recorded, phase, sent in applied
+                            if phase != "insertion"])
+    assert lateral_gap.mean() > 1e-4  # the robot was perturbed: ~0.24 mm per axis on average
+    assert all(np.allclose(sent, recorded, atol=1e-7) for recorded, phase, sent in applied if phase == "insertion")
+    assert all(np.array_equal(a[0], b[0]) for a, b in zip(applied, again, strict=True))
+
+
+def test_scripted_controller_argument_overrides_its_config():
+    env = InsertionEnv("te_mini_umnl_4", still_config())
+    demo = make_scripted_controller(env, "perturbation_std_m=0.0002,align_gain=0.4")
+    assert (demo.cfg.perturbation_std_m, demo.cfg.align_gain) == (0.0002, 0.4)
+    for bad in ("stiffness=3", "align_gain", "align_gain=fast", "perturbation_std_m=-1"):
+        with pytest.raises(ValueError):
+            make_scripted_controller(env, bad)
+    env.close()
 
 
 def test_env_passes_gymnasium_checker():

@@ -6,7 +6,8 @@ import nbformat
 import pytest
 from nbclient import NotebookClient
 
-from cdp_train.study import PRESETS, STAGES, Study
+from cdp_data.mcap_reader import read_episode
+from cdp_train.study import IN_DOMAIN, PRESETS, STAGES, Study
 from tests.test_training import TINY
 
 NOTEBOOK = Path(__file__).parents[1] / "notebooks" / "study_results.ipynb"
@@ -15,7 +16,8 @@ NOTEBOOK = Path(__file__).parents[1] / "notebooks" / "study_results.ipynb"
 def test_quick_study_runs_every_stage_resumes_and_feeds_the_notebook(tmp_path, monkeypatch):
     cfg = dataclasses.replace(PRESETS["quick"], out=str(tmp_path / "study"), results=str(tmp_path / "results"),
                               demos_per_connector=2, eval_episodes=1, finetune_demos=1, max_batches_per_epoch=1,
-                              batch_size=4, workers=1, policy_overrides=TINY, checkpoint="best")
+                              batch_size=4, workers=1, policy_overrides=(*TINY, ("n_action_steps", 1)),
+                              checkpoint="best", finetune_replay_demos=1)
     lines = []
     state = Study(cfg, log=lines.append).run()
     assert all(state["stages"][s]["done"] for s in STAGES)
@@ -25,6 +27,12 @@ def test_quick_study_runs_every_stage_resumes_and_feeds_the_notebook(tmp_path, m
                    ["controller"] for name in ("vision", "vision+force+tactile")}
     assert all(c.endswith("/best_checkpoint") for c in controllers), controllers
     assert any("no validation split" in line and "finetune" in line for line in lines)
+    demo = read_episode(next((tmp_path / "study" / "demos").glob("*.mcap")))
+    assert demo.metadata["controller"] == "scripted:perturbation_std_m=0.0003"  # DART demos
+    assert demo.metadata["controller_config"]["perturbation_std_m"] == 0.0003
+    # The fine-tune trains on the new connector's demo plus one replayed demo per in-domain connector.
+    manifest = json.loads((tmp_path / "study" / "finetune" / "dataset" / "manifest.json").read_text())
+    assert sorted(e["connector"] for e in manifest["episodes"]) == sorted(["molex_6", *IN_DOMAIN])
     results = tmp_path / "results"
     summary = json.loads((results / "summary.json").read_text())
     assert set(summary["in_domain"]) == {"vision", "vision+force", "vision+force+tactile"}
@@ -32,9 +40,15 @@ def test_quick_study_runs_every_stage_resumes_and_feeds_the_notebook(tmp_path, m
     assert set(summary["zero_shot"]) == {"te_micro_mnl_6_black", "molex_6", "usb_a"}
     assert summary["finetune"]["connector"] == "molex_6" and summary["finetune"]["demos"] == 1
     assert summary["force_ablation"]["relative_change"] > 0  # the V+F policy reads its wrench input
+    # Every policy once more with the paper's 8 steps per chunk, beside the study's 1.
+    assert set(summary["replanning"]) == set(summary["in_domain"])
+    assert set(summary["replanning"]["vision"]) == {"1", "8"}
+    replanned = json.loads((tmp_path / "study" / "replanning" / "vision" / "index.json").read_text())["episodes"]
+    assert all(r["controller"].endswith("?action_steps=8") for r in replanned)
     assert set(summary["wall_time_s"]) >= {"demos", "dataset", "train", "eval", "zero_shot", "finetune"}
     for name in ("tables.md", "table1_overall.csv", "table2_ablation.csv", "table3_zero_shot.csv",
-                 "table4_finetune.csv", "force_ablation.csv", "run_info.json", "report/report.html"):
+                 "table4_finetune.csv", "force_ablation.csv", "replanning.csv", "run_info.json",
+                 "report/report.html"):
         assert (results / name).is_file(), name
     assert "paper: ContactDP" in (results / "tables.md").read_text()
     again = []

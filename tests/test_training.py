@@ -151,6 +151,19 @@ def test_runner_plans_a_chunk_every_n_action_steps_and_finishes_an_episode(datas
     again = run_episode(env, PolicyController(load_policy(tmp_path / "run" / "checkpoint")), seed=3)
     assert (again.steps, again.termination_reason) == (result.steps, result.termination_reason)
 
+    # Options after "?": re-plan every 3 steps, with the wrench zeroed.
+    from cdp_train import runner
+
+    runner._LOADED[str(tmp_path / "run")] = policy
+    controller = runner.make_policy_controller(env, f"{tmp_path / 'run'}?zero=force&action_steps=3")
+    assert (controller.action_steps, controller.zeroed) == (3, frozenset({"force"}))
+    calls.clear()
+    replanned = run_episode(env, controller, seed=3)
+    assert len(calls) == -(-replanned.steps // 3)
+    for bad in ("zero=vision", "action_steps=0", "action_steps=16", "action_steps=two", "steps=2"):
+        with pytest.raises(ValueError):
+            runner.make_policy_controller(env, f"{tmp_path / 'run'}?{bad}")
+
 
 def test_policy_rollouts_are_recorded_like_demos(dataset, tmp_path):
     from cdp_data.collect_cli import main as collect_main
