@@ -156,6 +156,17 @@ def test_scripted_controller_argument_overrides_its_config():
     env.close()
 
 
+def test_grasp_tilt_stiffness_reaches_the_in_hand_hinge():
+    from cdp_sim.config import PhysicsConfig, SimConfig
+
+    env = InsertionEnv("te_mini_umnl_4", SimConfig(physics=PhysicsConfig(grasp_tilt_stiffness_nm_per_rad=0.5)))
+    hinge = mujoco.mj_name2id(env.model, mujoco.mjtObj.mjOBJ_JOINT, "plug_tilt")
+    assert env.model.jnt_stiffness[hinge] == pytest.approx(0.5)
+    env.close()
+    with pytest.raises(ValueError, match="grasp_tilt_stiffness"):
+        PhysicsConfig(grasp_tilt_stiffness_nm_per_rad=0.0)
+
+
 def test_env_passes_gymnasium_checker():
     env = InsertionEnv("usb_a")
     with warnings.catch_warnings():

@@ -64,3 +64,4 @@ def test_quick_study_runs_every_stage_resumes_and_feeds_the_notebook(tmp_path, m
                    resources={"metadata": {"path": str(NOTEBOOK.parent)}}).execute()
     assert (results / "figures" / "in_domain_success.png").is_file()
     assert (results / "figures" / "generalization.png").is_file()
+    assert (results / "figures" / "replanning.png").is_file()
