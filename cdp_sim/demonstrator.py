@@ -20,6 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from cdp_sim.config import ControllerConfig
+from cdp_sim.tomlconfig import dataclass_from_dict
 
 PHASES = ("approach", "alignment", "insertion")
 
@@ -126,13 +127,13 @@ def make_scripted_controller(env, argument: str | None) -> ScriptedDemonstrator:
     """Controller factory registered as ``scripted`` (see ``cdp_data.controllers``). The argument,
     if any, overrides ``DemonstratorConfig`` fields: ``scripted:perturbation_std_m=0.0003,align_gain=0.4``."""
     overrides = {}
-    fields = [f.name for f in dataclasses.fields(DemonstratorConfig)]
     for item in filter(None, (argument or "").split(",")):
         name, sep, value = item.partition("=")
-        if not sep or name not in fields:
-            raise ValueError(f"expected FIELD=NUMBER with FIELD one of {', '.join(fields)}, got '{item}'")
+        if not sep:
+            raise ValueError(f"expected FIELD=NUMBER, got '{item}'")
         try:
             overrides[name] = float(value)
         except ValueError:
             raise ValueError(f"'{name}' needs a number, got '{value}'") from None
-    return ScriptedDemonstrator(env.cfg.controller, DemonstratorConfig(**overrides))
+    return ScriptedDemonstrator(env.cfg.controller,
+                                dataclass_from_dict(DemonstratorConfig, overrides, "scripted controller"))

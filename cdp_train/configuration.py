@@ -129,7 +129,8 @@ class PolicyConfig:
                                             f"choose from {sorted(MODALITIES)}")
         need(self.horizon >= 1 and self.n_obs_steps >= 1 and self.action_dim >= 1,
              "horizon, n_obs_steps and action_dim must be >= 1")
-        need(1 <= self.n_action_steps <= self.horizon, f"n_action_steps must be in 1..horizon ({self.horizon})")
+        need(1 <= self.n_action_steps <= self.max_action_steps,
+             f"n_action_steps must be in 1..{self.max_action_steps} (the chunk from the newest observation on)")
         need(1 <= self.image_obs_steps <= self.n_obs_steps, f"image_obs_steps must be in 1..n_obs_steps "
                                                             f"({self.n_obs_steps})")
         for name in ("wrist_image_shape", "wrist_crop_shape", "tactile_image_shape"):
@@ -226,6 +227,11 @@ class PolicyConfig:
         """Fields that differ: name -> (self's value, other's value)."""
         a, b = self.to_dict(), other.to_dict()
         return {k: (a[k], b[k]) for k in a if a[k] != b[k]}
+
+    @property
+    def max_action_steps(self) -> int:
+        """The predicted steps from the newest observation on: at most this many can be executed."""
+        return self.horizon - self.n_obs_steps + 1
 
     @classmethod
     def preset(cls, name: str, **overrides: Any) -> PolicyConfig:

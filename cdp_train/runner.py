@@ -44,9 +44,8 @@ class PolicyController:
         self.config = policy.config
         # Steps executed per chunk before re-planning; fewer reacts sooner to contact.
         self.action_steps = self.config.n_action_steps if action_steps is None else action_steps
-        if not 1 <= self.action_steps <= self.config.horizon - self.config.n_obs_steps + 1:
-            raise ValueError(f"action_steps must be in 1..{self.config.horizon - self.config.n_obs_steps + 1}, "
-                             f"got {self.action_steps}")
+        if not 1 <= self.action_steps <= self.config.max_action_steps:
+            raise ValueError(f"action_steps must be in 1..{self.config.max_action_steps}, got {self.action_steps}")
         self.checkpoint = checkpoint
         self._generator = torch.Generator().manual_seed(seed)
         self._observations: deque = deque(maxlen=self.config.n_obs_steps)
@@ -110,13 +109,14 @@ def make_policy_controller(env, argument: str | None) -> PolicyController:
     zeroed, action_steps = frozenset(), None
     for option in filter(None, query.split("&")):
         key, _, value = option.partition("=")
-        if key == "zero" and (zeroed := frozenset(v for v in value.split(",") if v)) <= {"force", "tactile"}:
-            continue
-        if key == "action_steps" and value.isdigit():
+        inputs = frozenset(v for v in value.split(",") if v)
+        if key == "zero" and inputs <= {"force", "tactile"}:
+            zeroed = inputs
+        elif key == "action_steps" and value.isdigit():
             action_steps = int(value)
-            continue
-        raise ValueError(f"unknown option '{option}' (use zero=force, zero=tactile, zero=force,tactile "
-                         f"or action_steps=N)")
+        else:
+            raise ValueError(f"unknown option '{option}' (use zero=force, zero=tactile, zero=force,tactile "
+                             f"or action_steps=N)")
     path = Path(location)
     if location not in _LOADED:  # a worker records many episodes with the same policy
         try:
