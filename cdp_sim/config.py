@@ -25,14 +25,18 @@ class PhysicsConfig:
     solimp: tuple[float, float, float] = (0.95, 0.99, 0.0005)
     impratio: float = 10.0
     friction: float = 0.3  # plug–socket sliding friction (nylon on nylon)
-    # In-hand rotational compliance of the grasp, about the pad normal: how far contact tilts the plug.
-    grasp_tilt_stiffness_nm_per_rad: float = 2.0
+    # The grasp is two 2 mm gels (shear modulus ~0.1 MPa) over ~1 cm² of contact each: in-hand it is
+    # compliant. Twisting about the pad normal (G·J/t, both pads) estimates to ~0.1 N·m/rad; 0.5 is what the
+    # scripted demonstrator still inserts with on every connector. Shear along the pad surface (x and z):
+    # G·A/t, both pads, ~1e4 N/m; inf holds the plug rigidly there.
+    grasp_tilt_stiffness_nm_per_rad: float = 0.5
+    grasp_shear_stiffness_n_per_m: float = 1e4
 
     def __post_init__(self) -> None:
         if self.dt_s <= 0 or self.solref_timeconst_s < 2 * self.dt_s:
             raise ValueError("physics: need dt_s > 0 and solref_timeconst_s >= 2 * dt_s")
-        if self.grasp_tilt_stiffness_nm_per_rad <= 0:
-            raise ValueError("physics: grasp_tilt_stiffness_nm_per_rad must be > 0")
+        if self.grasp_tilt_stiffness_nm_per_rad <= 0 or self.grasp_shear_stiffness_n_per_m <= 0:
+            raise ValueError("physics: grasp_tilt_stiffness_nm_per_rad and grasp_shear_stiffness_n_per_m must be > 0")
 
 
 @dataclass(frozen=True)
@@ -72,6 +76,10 @@ class TactileConfig:
     gel_thickness_m: float = 0.002
     squeeze_m: float = 0.0003  # how far the grasped housing presses into each gel
     light_elevation_deg: float = 35.0
+    # Dark markers printed on the gel (GelSight Mini's marker gel) at this pitch; they move with the gel's
+    # shear, so in-hand slip and twist show in o(t) - o(0). 0 = a gel without markers.
+    marker_pitch_m: float = 0.0012
+    marker_radius_m: float = 0.0003
 
 
 @dataclass(frozen=True)

@@ -127,6 +127,7 @@ class InsertionEnv(gym.Env):
         mujoco.mj_resetData(m, d)
         d.qpos[self._tilt_qadr] = self.draw.grasp_tilt_rad
         mujoco.mj_forward(m, d)
+        self._grasped_pose = self._plug_in_gripper()  # the gels are unsheared as the grasp closes
         tcp = self._tcp_true()
         self.controller.reset(tcp)
         d.ctrl[:3] = self.controller.setpoint(1.0)
@@ -146,6 +147,20 @@ class InsertionEnv(gym.Env):
 
     def _tcp_true(self) -> np.ndarray:
         return self.data.xpos[self._ids["gripper"]].copy()
+
+    def _plug_in_gripper(self) -> tuple[np.ndarray, np.ndarray]:
+        """The plug's (position, rotation) in the gripper frame."""
+        d, g, p = self.data, self._ids["gripper"], self._ids["plug"]
+        rot_g = d.xmat[g].reshape(3, 3)
+        return rot_g.T @ (d.xpos[p] - d.xpos[g]), rot_g.T @ d.xmat[p].reshape(3, 3)
+
+    def _in_hand_displacement(self, points: np.ndarray) -> np.ndarray:
+        """How far the plug's material at world ``points`` (N, 3) has moved in the hand since the grasp."""
+        d, g, p = self.data, self._ids["gripper"], self._ids["plug"]
+        local = (points - d.xpos[p]) @ d.xmat[p].reshape(3, 3)  # in the plug frame
+        pos0, rot0 = self._grasped_pose
+        rot_g = d.xmat[g].reshape(3, 3)
+        return points - (d.xpos[g] + (pos0 + local @ rot0.T) @ rot_g.T)
 
     def _tip_true(self) -> np.ndarray:
         return self.data.xpos[self._ids["plug"]].copy()
@@ -242,7 +257,7 @@ class InsertionEnv(gym.Env):
             tcp_measured = self._tcp_true() + rng.normal(0.0, self.cfg.noise.pose_std_m, 3)
         obs = {"wrist_rgb": self.camera.read(self.data, rng)}
         for side, pad in self.pads.items():
-            rgb, depth = pad.read(self.model, self.data, rng)
+            rgb, depth = pad.read(self.model, self.data, rng, self._in_hand_displacement)
             obs[f"tactile_{side}"] = rgb
             obs[f"tactile_{side}_depth"] = depth
         obs["wrench"] = np.asarray(wrench, dtype=np.float32)

@@ -3,8 +3,9 @@
 Frames: z = 0 is the socket mouth, z up. The tool centre point (TCP) is the origin of the
 ``gripper`` body, midway between the two tactile pads; a three-slide carriage (the robot) moves it.
 The ``ft`` site sits where the gripper meets the carriage (the robot flange). The plug hangs in the
-gripper on a stiff hinge about the pad normal (y): the one rotation a parallel grasp does not pin,
-so the plug can tilt in hand under contact — visible to the tactile pads and the wrist F/T.
+gripper on a hinge about the pad normal (y), the one rotation a parallel grasp does not pin, and on
+two slides along the pads (x, z) for the gels' shear, so contact tilts and shifts it in hand —
+visible to the tactile pads (and their markers) and the wrist F/T.
 """
 
 from __future__ import annotations
@@ -31,6 +32,10 @@ GRIPPER_MASS_KG = 0.3
 TILT_DAMPING_NMS_PER_RAD = 0.02
 # Raises the tilt joint's effective inertia so a stiff (2 Nm/rad) grasp on a 5 g plug stays stable at dt = 1 ms.
 TILT_ARMATURE_KG_M2 = 5e-5
+# Likewise the gel-shear slides: a bare 5 g plug on 1e4 N/m is pushed ~20 µm into the socket walls by contact
+# impulses at dt = 0.5 ms; with 60 g of armature <= 6 µm (measured), and it still settles in ~10 ms (62 Hz).
+SHEAR_ARMATURE_KG = 0.06
+SHEAR_DAMPING_RATIO = 1.0
 
 
 @dataclass(frozen=True)
@@ -183,6 +188,17 @@ def _plug_geoms(spec: ConnectorSpec) -> list[str]:
     return geoms
 
 
+def _shear_joints(cfg: SimConfig) -> str:
+    """Slides along the pad surface (x, z) for a finite gel shear stiffness; none for a rigid grasp."""
+    k = cfg.physics.grasp_shear_stiffness_n_per_m
+    if not np.isfinite(k):
+        return ""
+    damping = 2 * SHEAR_DAMPING_RATIO * np.sqrt(k * (PLUG_MASS_KG + SHEAR_ARMATURE_KG))
+    return "".join(f'<joint name="plug_shear_{axis}" type="slide" axis="{vec}" stiffness="{k:.6g}" '
+                   f'damping="{damping:.6g}" armature="{SHEAR_ARMATURE_KG}"/>'
+                   for axis, vec in (("x", "1 0 0"), ("z", "0 0 1")))
+
+
 def _look_at_xyaxes(pos: np.ndarray, target: np.ndarray) -> tuple[float, ...]:
     forward = (target - pos) / np.linalg.norm(target - pos)
     right = np.cross(forward, [0.0, 0.0, 1.0])
@@ -227,6 +243,7 @@ def _gripper_xml(spec: ConnectorSpec, cfg: SimConfig, layout: SceneLayout) -> st
         <site name="ft" pos="0 0 {palm_z + 10 * MM:.6g}" size="0.002" group="2"/>
         {chr(10).join('        ' + p for p in parts)}
         <body name="plug" pos="{_f(*tip)}" gravcomp="1">
+          {_shear_joints(cfg)}
           <joint name="plug_tilt" type="hinge" axis="0 1 0" pos="0 0 {-tip[2]:.6g}"
                  stiffness="{cfg.physics.grasp_tilt_stiffness_nm_per_rad:.6g}" damping="{TILT_DAMPING_NMS_PER_RAD}"
                  armature="{TILT_ARMATURE_KG_M2}"/>

@@ -84,8 +84,9 @@ class TactilePad:
         self._lights, self._colours = _gelsight_lights(cfg.light_elevation_deg)
         self.background = _gelsight_background(h, w, pattern_seed)
 
-    def indentation_m(self, model: mujoco.MjModel, data: mujoco.MjData) -> np.ndarray:
-        """How far the plug presses into the gel at each pixel, in metres (0 where untouched)."""
+    def _contact(self, model: mujoco.MjModel, data: mujoco.MjData) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """How far the plug presses into the gel at each pixel, in metres (0 where untouched), (h, w); and the
+        hit mask (h*w,) with the world points the rays hit (n_hit, 3)."""
         origin_site = data.site_xpos[self.site_id]
         rot = data.site_xmat[self.site_id].reshape(3, 3)
         into_gel = rot[:, 1]
@@ -100,10 +101,38 @@ class TactilePad:
         hits = origin + rays[hit] * self._dist[hit, None]
         depth[hit] = (hits - origin_site) @ into_gel
         depth = np.clip(depth, 0.0, self.cfg.gel_thickness_m)
-        return depth.reshape(self.cfg.height_px, self.cfg.width_px).astype(np.float32)
+        return depth.reshape(self.cfg.height_px, self.cfg.width_px).astype(np.float32), hit, hits
 
-    def shade(self, indentation_m: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-        """The RGB tactile image for an indentation map."""
+    def shear_m(self, data: mujoco.MjData, hit: np.ndarray, hits: np.ndarray, in_hand_displacement) -> np.ndarray:
+        """The gel surface's displacement along the pad (u, v), (h, w, 2) in metres: where the housing touches
+        it sticks to it and moves as the plug has moved in hand; around the contact it relaxes over ~1 mm."""
+        h, w = self.cfg.height_px, self.cfg.width_px
+        rot = data.site_xmat[self.site_id].reshape(3, 3)
+        field = np.zeros((h * w, 2))
+        if hit.any():
+            field[hit] = in_hand_displacement(hits) @ rot[:, [0, 2]]
+        field = field.reshape(h, w, 2).astype(np.float32)
+        return cv2.GaussianBlur(field, (0, 0), sigmaX=max(1e-3 / self.pixel_m, 0.5))
+
+    def _markers(self, shear_m: np.ndarray) -> np.ndarray:
+        """Marker darkness in [0, 1] per pixel: dots on a grid, each displaced by the shear at its rest place."""
+        h, w = self.cfg.height_px, self.cfg.width_px
+        pitch_px = self.cfg.marker_pitch_m / self.pixel_m
+        rows = np.arange(pitch_px / 2, h, pitch_px)
+        cols = np.arange(pitch_px / 2, w, pitch_px)
+        rr, cc = (a.ravel() for a in np.meshgrid(rows, cols, indexing="ij"))
+        at = shear_m[np.clip(rr.astype(int), 0, h - 1), np.clip(cc.astype(int), 0, w - 1)]
+        cc = cc + at[:, 0] / self.pixel_m  # u runs along the columns
+        rr = rr - at[:, 1] / self.pixel_m  # v runs up, rows down
+        sigma_px = self.cfg.marker_radius_m / self.pixel_m
+        y, x = np.arange(h) + 0.5, np.arange(w) + 0.5
+        gy = np.exp(-((y[None, :] - rr[:, None]) ** 2) / (2 * sigma_px ** 2))  # (markers, h)
+        gx = np.exp(-((x[None, :] - cc[:, None]) ** 2) / (2 * sigma_px ** 2))  # (markers, w)
+        return np.clip(gy.T @ gx, 0.0, 1.0)
+
+    def shade(self, indentation_m: np.ndarray, rng: np.random.Generator,
+              shear_m: np.ndarray | None = None) -> np.ndarray:
+        """The RGB tactile image for an indentation map (and, with markers, the gel's shear field)."""
         # Elastomer spreads a sharp edge over ~0.3 mm.
         soft = cv2.GaussianBlur(indentation_m, (0, 0), sigmaX=max(0.3e-3 / self.pixel_m, 0.5))
         gy, gx = np.gradient(soft, self.pixel_m)
@@ -114,11 +143,18 @@ class TactilePad:
         image = self.background + 180.0 * shading @ self._colours
         # Pressed gel shows the housing's surface through the membrane: slightly darker.
         image -= 40.0 * (soft / self.cfg.gel_thickness_m)[..., None]
+        if self.cfg.marker_pitch_m > 0:
+            image *= 1.0 - 0.7 * self._markers(np.zeros((*soft.shape, 2)) if shear_m is None else shear_m)[..., None]
         return _add_noise(np.clip(image, 0, 255), self.noise_std, rng)
 
-    def read(self, model: mujoco.MjModel, data: mujoco.MjData, rng: np.random.Generator):
-        depth = self.indentation_m(model, data)
-        return self.shade(depth, rng), depth
+    def read(self, model: mujoco.MjModel, data: mujoco.MjData, rng: np.random.Generator, in_hand_displacement=None):
+        """(RGB image, indentation); ``in_hand_displacement`` maps world points on the plug to how far they
+        moved in hand since the grasp, which moves the markers."""
+        depth, hit, hits = self._contact(model, data)
+        shear = None
+        if self.cfg.marker_pitch_m > 0 and in_hand_displacement is not None:
+            shear = self.shear_m(data, hit, hits, in_hand_displacement)
+        return self.shade(depth, rng, shear), depth
 
 
 def _gelsight_lights(elevation_deg: float) -> tuple[np.ndarray, np.ndarray]:

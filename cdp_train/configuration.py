@@ -63,6 +63,10 @@ class PolicyConfig:
     # on the normalised wrench, and on the tactile difference images (in [0, 1] intensity units).
     wrench_augment_std: float = 0.0
     tactile_augment_std: float = 0.0
+    # Training-time probability, per sample, that the tactile differences are replaced by zeros (no change
+    # since the first frame): the policy must act from vision and force alone then, so tactile can only
+    # refine what they give rather than stand in for them (measured in results/README.md).
+    tactile_dropout: float = 0.0
 
     # Optional proprioceptive state -> MLP.
     state_dim: int = 0
@@ -147,6 +151,7 @@ class PolicyConfig:
              "tactile_width must be a multiple of tactile_group_channels")
         need(self.wrench_window >= 0, "wrench_window must be >= 0")
         need(min(self.wrench_augment_std, self.tactile_augment_std) >= 0, "augmentation noise must be >= 0")
+        need(0.0 <= self.tactile_dropout < 1.0, "tactile_dropout must be in [0, 1)")
         need(len(self.force_mlp_dims) >= 1 and min(self.force_mlp_dims) >= 1, "force_mlp_dims must be positive")
         need(len(self.state_mlp_dims) >= 1 and min(self.state_mlp_dims) >= 1, "state_mlp_dims must be positive")
         need("state" not in self.modalities or self.state_dim >= 1, "modality 'state' needs state_dim >= 1")

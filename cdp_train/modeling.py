@@ -250,6 +250,10 @@ class ObservationEncoder(nn.Module):
                 ref = _require(batch, f"{key}_reference", feature_shapes[f"{key}_reference"])
                 diffs.append(_jitter((frames - ref.unsqueeze(1)).flatten(0, 1), cfg.tactile_augment_std, augment))
             b = diffs[0].shape[0] // k
+            if augment and cfg.tactile_dropout > 0:
+                kept = (torch.rand(b, device=diffs[0].device) >= cfg.tactile_dropout).to(diffs[0].dtype)
+                kept = kept.repeat_interleave(k).view(-1, 1, 1, 1)  # a sample's frames are dropped together
+                diffs = [d * kept for d in diffs]
             feats.append(self.tactile(diffs).reshape(b, -1))
         if self.force is not None:
             key = "observation.wrench"

@@ -91,7 +91,11 @@ class StudyConfig:
 #   every step instead of the paper's 8 lifts success 0.30 -> 0.90 (4 steps: 0.50, 2: 0.63). Our episodes
 #   are ~20 policy steps, so an 8-step chunk runs blind through a third of one; the vision-only policy,
 #   which cannot react to contact anyway, stays at 0.45-0.55 either way.
-STUDY_POLICY = (("lr", 3e-4), ("prediction_type", "sample"), ("n_action_steps", 1))
+# Measured on the compliant gel grasp (markers, shear), TE 4-pos, 100 DART demos, 40 epochs, 40 episodes: the
+#   tactile encoder memorises the demos (V+F+T train / validation loss 0.0081 / 0.0356, success 0.725, against
+#   V+F's 0.0179 / 0.0239 and 0.85); blanking the tactile input of half the training samples (tactile_dropout
+#   0.5) gives 0.0186 / 0.0259 and 0.825. It only acts on policies that read tactile.
+STUDY_POLICY = (("lr", 3e-4), ("prediction_type", "sample"), ("n_action_steps", 1), ("tactile_dropout", 0.5))
 # Same setting: DART demos (0.3 mm lateral noise before insertion) 0.90 -> 0.95 at 1 step, 0.63 -> 0.75 at 2;
 # the demonstrator still succeeds on 90/90 and its peak Fz is unchanged (5.5 N).
 DEMO_PERTURBATION_STD_M = 0.0003
@@ -103,7 +107,7 @@ PRESETS = {
     # Fine-tuning replays 10 in-domain demos per connector beside the 10 new ones: measured with the previous
     # study's ContactDP (re-planning every step) on 50 Molex episodes, 1.00 zero-shot -> 0.92 fine-tuned on
     # the Molex demos alone, 0.98 with the replay.
-    "full": StudyConfig(out="runs/study_v4", epochs=60, finetune_epochs=60, finetune_lr=5e-5,
+    "full": StudyConfig(out="runs/study_v5", epochs=60, finetune_epochs=60, finetune_lr=5e-5,
                         finetune_replay_demos=10, demo_perturbation_std_m=DEMO_PERTURBATION_STD_M,
                         policy_overrides=STUDY_POLICY),
     # The same stages, tiny: the README's main job and a test run it.

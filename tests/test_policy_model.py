@@ -185,6 +185,28 @@ def test_contact_input_noise_applies_in_training_only(data):
         tiny({"force"}, wrench_augment_std=-1.0)
 
 
+def test_tactile_dropout_blanks_whole_samples_in_training_only(data):
+    torch.manual_seed(0)
+    cfg = tiny({"tactile"}, tactile_dropout=0.5)
+    policy = DiffusionPolicy(cfg, stats_of(data))
+    touched, untouched = only(data, cfg), only(data, cfg)
+    for finger in cfg.tactile_fingers:
+        key = f"observation.images.tactile_{finger}"
+        reference = untouched[f"{key}_reference"].unsqueeze(1).expand_as(untouched[key])
+        touched[key] = reference + torch.rand_like(reference)  # every sample's every frame changed
+        untouched[key] = reference
+    blank = policy.encode_observations(untouched, augment=False)
+    assert torch.equal(policy.encode_observations(touched, augment=False), policy.encode_observations(touched))
+    ever_dropped = torch.zeros(blank.shape[0], dtype=torch.bool)
+    for _ in range(8):
+        dropped = torch.isclose(policy.encode_observations(touched, augment=True), blank, atol=1e-5).all(dim=1)
+        assert not dropped.all()
+        ever_dropped |= dropped  # a dropped sample matches the blank on both steps and fingers at once
+    assert ever_dropped.any()
+    with pytest.raises(PolicyConfigError, match="tactile_dropout"):
+        tiny({"tactile"}, tactile_dropout=1.0)
+
+
 def test_wrist_crop_is_random_per_image_in_training_and_central_in_eval():
     images = torch.arange(2 * 3 * 10 * 10, dtype=torch.float32).view(2, 3, 10, 10).repeat(16, 1, 1, 1)
     assert torch.equal(crop_images(images, (6, 6), random=False), images[:, :, 2:8, 2:8])

@@ -159,12 +159,47 @@ def test_scripted_controller_argument_overrides_its_config():
 def test_grasp_tilt_stiffness_reaches_the_in_hand_hinge():
     from cdp_sim.config import PhysicsConfig, SimConfig
 
-    env = InsertionEnv("te_mini_umnl_4", SimConfig(physics=PhysicsConfig(grasp_tilt_stiffness_nm_per_rad=0.5)))
+    env = InsertionEnv("te_mini_umnl_4", SimConfig(physics=PhysicsConfig(grasp_tilt_stiffness_nm_per_rad=0.8)))
     hinge = mujoco.mj_name2id(env.model, mujoco.mjtObj.mjOBJ_JOINT, "plug_tilt")
-    assert env.model.jnt_stiffness[hinge] == pytest.approx(0.5)
+    assert env.model.jnt_stiffness[hinge] == pytest.approx(0.8)
     env.close()
     with pytest.raises(ValueError, match="grasp_tilt_stiffness"):
         PhysicsConfig(grasp_tilt_stiffness_nm_per_rad=0.0)
+
+
+def test_gel_shear_shows_in_the_tactile_markers_once_in_contact():
+    """Sheared gels let contact push the plug along the pads; the markers move with them, so the change
+    since the first frame rises well above the sensor noise in contact and stays at it before. A rigid
+    grasp on plain gels (the previous simulator) hardly shows the contact."""
+    from cdp_sim.config import PhysicsConfig, SimConfig, TactileConfig
+
+    def tactile_change(cfg: SimConfig) -> tuple[dict, float]:
+        env = InsertionEnv("te_mini_umnl_4", cfg)
+        obs, info = env.reset(seed=1)
+        demo = ScriptedDemonstrator(env.cfg.controller)
+        demo.reset(obs, info)
+        slides = [env.model.jnt_qposadr[j] for j in range(env.model.njnt)
+                  if env.model.joint(j).name.startswith("plug_shear")]
+        first, change, slip = obs["tactile_left"].astype(float), {}, 0.0
+        while True:
+            step = demo.act(obs, info)
+            obs, _, terminated, truncated, info = env.step(step.action)
+            change.setdefault(step.phase, []).append(np.abs(obs["tactile_left"] - first).mean())
+            slip = max([slip, *np.abs(env.data.qpos[slides])])
+            if terminated or truncated:
+                break
+        env.close()
+        assert info["success"]
+        return {phase: float(np.mean(v)) for phase, v in change.items()}, slip
+
+    sheared, slip = tactile_change(SimConfig())
+    stiff = PhysicsConfig(grasp_tilt_stiffness_nm_per_rad=2.0, grasp_shear_stiffness_n_per_m=float("inf"))
+    rigid, no_slip = tactile_change(SimConfig(physics=stiff, tactile=TactileConfig(marker_pitch_m=0.0)))
+    assert slip > 5e-5 and no_slip == 0  # 1-2 N of contact over 1e4 N/m moves the plug ~0.1 mm in hand
+    assert sheared["alignment"] > 1.3 * sheared["approach"]
+    assert rigid["alignment"] < 1.15 * rigid["approach"]  # the rigid grasp's contact hardly shows
+    with pytest.raises(ValueError, match="grasp_shear_stiffness"):
+        PhysicsConfig(grasp_shear_stiffness_n_per_m=0.0)
 
 
 def test_env_passes_gymnasium_checker():
