@@ -16,7 +16,7 @@ from cdp_sim.tomlconfig import dataclass_from_dict, read_toml
 class PhysicsConfig:
     # Contacts penetrate about (impact speed x solref time constant), and the time constant must stay
     # >= 2 * dt_s for MuJoCo to honour it: 0.5 ms / 1 ms keeps a 10 mm/s touch-down and wall contacts
-    # under 0.2 x a 40 µm clearance (measured: <= 6 µm on all six connectors).
+    # under 0.2 x a 40 µm clearance (measured: 5.0-6.1 µm on all six connectors).
     dt_s: float = 0.0005
     solref_timeconst_s: float = 0.001
     solref_dampratio: float = 1.0
@@ -25,10 +25,10 @@ class PhysicsConfig:
     solimp: tuple[float, float, float] = (0.95, 0.99, 0.0005)
     impratio: float = 10.0
     friction: float = 0.3  # plug–socket sliding friction (nylon on nylon)
-    # The grasp is two 2 mm gels (shear modulus ~0.1 MPa) over ~1 cm² of contact each: in-hand it is
-    # compliant. Twisting about the pad normal (G·J/t, both pads) estimates to ~0.1 N·m/rad; 0.5 is what the
-    # scripted demonstrator still inserts with on every connector. Shear along the pad surface (x and z):
-    # G·A/t, both pads, ~1e4 N/m; inf holds the plug rigidly there.
+    # The grasp is two 2 mm gels (shear modulus ~0.1 MPa) over ~1 cm² of contact each, so in hand it is
+    # compliant. Shear along the pad surface (x and z): G·A/t for both pads, ~1e4 N/m; inf holds the plug
+    # rigidly there. Twist about the pad normal: G·J/t estimates ~0.1 N·m/rad; at 0.5 the scripted
+    # demonstrator inserts 178 of 180 episodes (30 per connector), at 0.2 with rigid shear 22 of 30 TE 4-pos.
     grasp_tilt_stiffness_nm_per_rad: float = 0.5
     grasp_shear_stiffness_n_per_m: float = 1e4
 

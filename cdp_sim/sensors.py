@@ -6,12 +6,16 @@ force at the flange) plus configured noise; none reads privileged state such as 
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import cv2
 import mujoco
 import numpy as np
 
 from cdp_sim.config import CameraConfig, NoiseConfig, TactileConfig
 from cdp_sim.scene import PLUG_GROUP
+
+MARKER_CONTRAST = 0.7  # a marker's centre transmits 30 % of the light
 
 
 class WristCamera:
@@ -103,7 +107,8 @@ class TactilePad:
         depth = np.clip(depth, 0.0, self.cfg.gel_thickness_m)
         return depth.reshape(self.cfg.height_px, self.cfg.width_px).astype(np.float32), hit, hits
 
-    def shear_m(self, data: mujoco.MjData, hit: np.ndarray, hits: np.ndarray, in_hand_displacement) -> np.ndarray:
+    def _shear_field_m(self, data: mujoco.MjData, hit: np.ndarray, hits: np.ndarray,
+                       in_hand_displacement: Callable[[np.ndarray], np.ndarray]) -> np.ndarray:
         """The gel surface's displacement along the pad (u, v), (h, w, 2) in metres: where the housing touches
         it sticks to it and moves as the plug has moved in hand; around the contact it relaxes over ~1 mm."""
         h, w = self.cfg.height_px, self.cfg.width_px
@@ -144,16 +149,16 @@ class TactilePad:
         # Pressed gel shows the housing's surface through the membrane: slightly darker.
         image -= 40.0 * (soft / self.cfg.gel_thickness_m)[..., None]
         if self.cfg.marker_pitch_m > 0:
-            image *= 1.0 - 0.7 * self._markers(np.zeros((*soft.shape, 2)) if shear_m is None else shear_m)[..., None]
+            shear_m = np.zeros((*soft.shape, 2)) if shear_m is None else shear_m
+            image *= 1.0 - MARKER_CONTRAST * self._markers(shear_m)[..., None]
         return _add_noise(np.clip(image, 0, 255), self.noise_std, rng)
 
-    def read(self, model: mujoco.MjModel, data: mujoco.MjData, rng: np.random.Generator, in_hand_displacement=None):
+    def read(self, model: mujoco.MjModel, data: mujoco.MjData, rng: np.random.Generator,
+             in_hand_displacement: Callable[[np.ndarray], np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
         """(RGB image, indentation); ``in_hand_displacement`` maps world points on the plug to how far they
         moved in hand since the grasp, which moves the markers."""
         depth, hit, hits = self._contact(model, data)
-        shear = None
-        if self.cfg.marker_pitch_m > 0 and in_hand_displacement is not None:
-            shear = self.shear_m(data, hit, hits, in_hand_displacement)
+        shear = self._shear_field_m(data, hit, hits, in_hand_displacement) if self.cfg.marker_pitch_m > 0 else None
         return self.shade(depth, rng, shear), depth
 
 
