@@ -87,6 +87,12 @@ class TactilePad:
         self.pixel_m = cfg.pad_size_m / w
         self._lights, self._colours = _gelsight_lights(cfg.light_elevation_deg)
         self.background = _gelsight_background(h, w, pattern_seed)
+        # Marker rest places (row, column, in pixels) on the unloaded gel; unused when marker_pitch_m is 0.
+        pitch_px = max(cfg.marker_pitch_m, self.pixel_m) / self.pixel_m
+        rows, cols = np.meshgrid(np.arange(pitch_px / 2, h, pitch_px), np.arange(pitch_px / 2, w, pitch_px),
+                                 indexing="ij")
+        self._marker_rc = np.stack([rows.ravel(), cols.ravel()], axis=1)
+        self._marker_px = np.clip(self._marker_rc.astype(int), 0, [h - 1, w - 1])
 
     def _contact(self, model: mujoco.MjModel, data: mujoco.MjData) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """How far the plug presses into the gel at each pixel, in metres (0 where untouched), (h, w); and the
@@ -122,13 +128,9 @@ class TactilePad:
     def _markers(self, shear_m: np.ndarray) -> np.ndarray:
         """Marker darkness in [0, 1] per pixel: dots on a grid, each displaced by the shear at its rest place."""
         h, w = self.cfg.height_px, self.cfg.width_px
-        pitch_px = self.cfg.marker_pitch_m / self.pixel_m
-        rows = np.arange(pitch_px / 2, h, pitch_px)
-        cols = np.arange(pitch_px / 2, w, pitch_px)
-        rr, cc = (a.ravel() for a in np.meshgrid(rows, cols, indexing="ij"))
-        at = shear_m[np.clip(rr.astype(int), 0, h - 1), np.clip(cc.astype(int), 0, w - 1)]
-        cc = cc + at[:, 0] / self.pixel_m  # u runs along the columns
-        rr = rr - at[:, 1] / self.pixel_m  # v runs up, rows down
+        at = shear_m[self._marker_px[:, 0], self._marker_px[:, 1]]
+        cc = self._marker_rc[:, 1] + at[:, 0] / self.pixel_m  # u runs along the columns
+        rr = self._marker_rc[:, 0] - at[:, 1] / self.pixel_m  # v runs up, rows down
         sigma_px = self.cfg.marker_radius_m / self.pixel_m
         y, x = np.arange(h) + 0.5, np.arange(w) + 0.5
         gy = np.exp(-((y[None, :] - rr[:, None]) ** 2) / (2 * sigma_px ** 2))  # (markers, h)
