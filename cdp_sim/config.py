@@ -31,12 +31,18 @@ class PhysicsConfig:
     # demonstrator inserts 178 of 180 episodes (30 per connector), at 0.2 with rigid shear 22 of 30 TE 4-pos.
     grasp_tilt_stiffness_nm_per_rad: float = 0.5
     grasp_shear_stiffness_n_per_m: float = 1e4
+    # Beyond the gels' elastic shear the housing slides over them once the in-hand force along the pads
+    # exceeds the grasp's friction (μ x grip force, both pads), and stays where it slid: an in-hand pose
+    # change that the wrench no longer shows once the force is gone. inf: the plug never slips.
+    grasp_slip_force_n: float = float("inf")
 
     def __post_init__(self) -> None:
         if self.dt_s <= 0 or self.solref_timeconst_s < 2 * self.dt_s:
             raise ValueError("physics: need dt_s > 0 and solref_timeconst_s >= 2 * dt_s")
         if self.grasp_tilt_stiffness_nm_per_rad <= 0 or self.grasp_shear_stiffness_n_per_m <= 0:
             raise ValueError("physics: grasp_tilt_stiffness_nm_per_rad and grasp_shear_stiffness_n_per_m must be > 0")
+        if self.grasp_slip_force_n <= 0:
+            raise ValueError("physics: grasp_slip_force_n must be > 0 (inf for a grasp that never slips)")
 
 
 @dataclass(frozen=True)

@@ -1,8 +1,9 @@
 """The paper's scripted demonstrator: approach → alignment → insertion, switched by force thresholds.
 
 It sees the same observation a policy does, plus the privileged aligned pose (x*, y*) and mated
-height from ``info["privileged"]`` — the "known errors" the paper's data collection relies on — and
-emits the same (dx, dy, dz) increments a policy would, with the phase it is in.
+height from ``info["privileged"]`` — the "known errors" the paper's data collection relies on, kept
+current where the plug slips in hand — and emits the same (dx, dy, dz) increments a policy would,
+with the phase it is in.
 
 With ``perturbation_std_m`` > 0 it collects DART-style demonstrations (Laskey et al., 2017): the
 increment sent to the robot carries lateral Gaussian noise, while the recorded action stays the
@@ -78,6 +79,9 @@ class ScriptedDemonstrator:
     def reset(self, obs: dict, info: dict) -> None:
         self.phase = "approach"
         self._noise = np.random.default_rng([int(info.get("seed") or 0), 7919])  # the same seed, the same episode
+        self._read_privileged(info)
+
+    def _read_privileged(self, info: dict) -> None:
         self._aligned_xy = np.asarray(info["privileged"]["aligned_tcp_xy_m"], dtype=float)
         self._mated_z = float(info["privileged"]["mated_tcp_z_m"])
 
@@ -99,6 +103,7 @@ class ScriptedDemonstrator:
 
     def _decide(self, obs: dict, info: dict) -> DemonstratorStep:
         c = self.cfg
+        self._read_privileged(info)
         fz = self._filtered_fz(obs, info)
         tcp = obs["tcp_pos"].astype(float)
         target = obs["target_pos"].astype(float)

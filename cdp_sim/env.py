@@ -61,6 +61,8 @@ class InsertionEnv(gym.Env):
             "carriage": mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "carriage"),
         }
         self._tilt_qadr = m.jnt_qposadr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, "plug_tilt")]
+        slip_joints = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, f"plug_slip_{axis}") for axis in "xz"]
+        self._slip_qadr = [m.jnt_qposadr[j] for j in slip_joints if j >= 0]
         self._nominal_plug_pos = m.body_pos[self._ids["plug"]].copy()
         self._nominal_light = m.light_diffuse.copy()
         self._nominal_rgba = m.geom_rgba.copy()
@@ -154,21 +156,29 @@ class InsertionEnv(gym.Env):
         rot_g = d.xmat[g].reshape(3, 3)
         return rot_g.T @ (d.xpos[p] - d.xpos[g]), rot_g.T @ d.xmat[p].reshape(3, 3)
 
-    def _in_hand_displacement(self, points: np.ndarray) -> np.ndarray:
-        """How far the plug's material at world ``points`` (N, 3) has moved in the hand since the grasp."""
+    def _slip_m(self) -> np.ndarray:
+        """How far the housing has slid over the gels since the grasp, in the gripper frame (3,)."""
+        slip = np.zeros(3)
+        if self._slip_qadr:
+            slip[[0, 2]] = self.data.qpos[self._slip_qadr]
+        return slip
+
+    def _gel_displacement(self, points: np.ndarray) -> np.ndarray:
+        """How far the gel surface touching the plug at world ``points`` (N, 3) has moved since the grasp: with
+        the plug's material, less what the housing slid over the gel."""
         d, g, p = self.data, self._ids["gripper"], self._ids["plug"]
         local = (points - d.xpos[p]) @ d.xmat[p].reshape(3, 3)  # in the plug frame
         pos0, rot0 = self._grasped_pose
         rot_g = d.xmat[g].reshape(3, 3)
-        return points - (d.xpos[g] + (pos0 + local @ rot0.T) @ rot_g.T)
+        return points - (d.xpos[g] + (pos0 + self._slip_m() + local @ rot0.T) @ rot_g.T)
 
     def _tip_true(self) -> np.ndarray:
         return self.data.xpos[self._ids["plug"]].copy()
 
     def _compute_privileged(self) -> dict:
         # The plug pivots about the TCP and must stand upright to mate, so the aligned pose is the
-        # one that puts the *untilted* tip over the socket centre.
-        tip_upright = self.model.body_pos[self._ids["plug"]]
+        # one that puts the *untilted* tip over the socket centre; where it slipped in hand, moves with it.
+        tip_upright = self.model.body_pos[self._ids["plug"]] + self._slip_m()
         socket_xy = np.array(self.draw.socket_offset_m)
         aligned_xy = socket_xy - tip_upright[:2]
         mated_z = -self.layout.mating_depth_m - tip_upright[2]
@@ -202,6 +212,7 @@ class InsertionEnv(gym.Env):
         if reason is None and self._time_s >= cfg.task.t_max_s - 1e-9:
             reason = "timeout"
         obs = self._observe(wrench[-1], tcp_measured[-1])
+        self._privileged = self._compute_privileged()
         success = reason == "success"
         info = {
             "time_s": self._time_s, "success": success, "termination_reason": reason,
@@ -210,7 +221,8 @@ class InsertionEnv(gym.Env):
             "tcp_samples": tcp_measured.astype(np.float32),
             "privileged": {**self._privileged, "plug_tip_m": self._tip_true().tolist(),
                            "max_penetration_m": self._max_penetration_m,
-                           "max_wall_penetration_m": self._max_wall_penetration_m},
+                           "max_wall_penetration_m": self._max_wall_penetration_m,
+                           "slip_m": self._slip_m()[[0, 2]].tolist()},
         }
         terminated = reason in ("success", "safety_xy", "force_limit")
         truncated = reason == "timeout"
@@ -257,7 +269,7 @@ class InsertionEnv(gym.Env):
             tcp_measured = self._tcp_true() + rng.normal(0.0, self.cfg.noise.pose_std_m, 3)
         obs = {"wrist_rgb": self.camera.read(self.data, rng)}
         for side, pad in self.pads.items():
-            rgb, depth = pad.read(self.model, self.data, rng, self._in_hand_displacement)
+            rgb, depth = pad.read(self.model, self.data, rng, self._gel_displacement)
             obs[f"tactile_{side}"] = rgb
             obs[f"tactile_{side}_depth"] = depth
         obs["wrench"] = np.asarray(wrench, dtype=np.float32)

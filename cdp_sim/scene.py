@@ -36,6 +36,10 @@ TILT_ARMATURE_KG_M2 = 5e-5
 # impulses at dt = 0.5 ms; with 60 g of armature <= 6 µm (measured), and it still settles in ~10 ms (62 Hz).
 SHEAR_ARMATURE_KG = 0.06
 SHEAR_DAMPING_RATIO = 1.0
+# The in-hand slip slides are dry friction. MuJoCo's default soft friction lets a stuck plug creep ~0.7 mm/s
+# under 1 N; this stiff reference holds it to ~1 µm over an episode (measured, TE 4-pos, 6 N limit).
+SLIP_SOLREF = "0.001 1"
+SLIP_SOLIMP = "0.9999 0.9999 0.001"
 
 
 @dataclass(frozen=True)
@@ -188,15 +192,23 @@ def _plug_geoms(spec: ConnectorSpec) -> list[str]:
     return geoms
 
 
+PAD_AXES = (("x", "1 0 0"), ("z", "0 0 1"))
+
+
 def _shear_joints(cfg: SimConfig) -> str:
-    """Slides along the pad surface (x, z) for a finite gel shear stiffness; none for a rigid grasp."""
-    k = cfg.physics.grasp_shear_stiffness_n_per_m
-    if not np.isfinite(k):
-        return ""
-    damping = 2 * SHEAR_DAMPING_RATIO * np.sqrt(k * (PLUG_MASS_KG + SHEAR_ARMATURE_KG))
-    return "".join(f'<joint name="plug_shear_{axis}" type="slide" axis="{vec}" stiffness="{k:.6g}" '
-                   f'damping="{damping:.6g}" armature="{SHEAR_ARMATURE_KG}"/>'
-                   for axis, vec in (("x", "1 0 0"), ("z", "0 0 1")))
+    """Slides along the pad surface (x, z): the gels' elastic shear (none for a rigid grasp) and, in series,
+    the housing slipping over the gels (dry friction, only where the grasp can slip)."""
+    k, slip = cfg.physics.grasp_shear_stiffness_n_per_m, cfg.physics.grasp_slip_force_n
+    joints = []
+    if np.isfinite(k):
+        damping = 2 * SHEAR_DAMPING_RATIO * np.sqrt(k * (PLUG_MASS_KG + SHEAR_ARMATURE_KG))
+        joints += [f'<joint name="plug_shear_{axis}" type="slide" axis="{vec}" stiffness="{k:.6g}" '
+                   f'damping="{damping:.6g}" armature="{SHEAR_ARMATURE_KG}"/>' for axis, vec in PAD_AXES]
+    if np.isfinite(slip):
+        joints += [f'<joint name="plug_slip_{axis}" type="slide" axis="{vec}" frictionloss="{slip:.6g}" '
+                   f'armature="{SHEAR_ARMATURE_KG}" '
+                   f'solreffriction="{SLIP_SOLREF}" solimpfriction="{SLIP_SOLIMP}"/>' for axis, vec in PAD_AXES]
+    return "".join(joints)
 
 
 def _look_at_xyaxes(pos: np.ndarray, target: np.ndarray) -> tuple[float, ...]:

@@ -114,14 +114,15 @@ class TactilePad:
         return depth.reshape(self.cfg.height_px, self.cfg.width_px).astype(np.float32), hit, hits
 
     def _shear_field_m(self, data: mujoco.MjData, hit: np.ndarray, hits: np.ndarray,
-                       in_hand_displacement: Callable[[np.ndarray], np.ndarray]) -> np.ndarray:
+                       gel_displacement: Callable[[np.ndarray], np.ndarray]) -> np.ndarray:
         """The gel surface's displacement along the pad (u, v), (h, w, 2) in metres: where the housing touches
-        it sticks to it and moves as the plug has moved in hand; around the contact it relaxes over ~1 mm."""
+        it sticks to it and moves with it (less any slip of the housing over the gel); around the contact it relaxes
+        over ~1 mm."""
         h, w = self.cfg.height_px, self.cfg.width_px
         rot = data.site_xmat[self.site_id].reshape(3, 3)
         field = np.zeros((h * w, 2))
         if hit.any():
-            field[hit] = in_hand_displacement(hits) @ rot[:, [0, 2]]
+            field[hit] = gel_displacement(hits) @ rot[:, [0, 2]]
         field = field.reshape(h, w, 2).astype(np.float32)
         return cv2.GaussianBlur(field, (0, 0), sigmaX=max(1e-3 / self.pixel_m, 0.5))
 
@@ -156,11 +157,11 @@ class TactilePad:
         return _add_noise(np.clip(image, 0, 255), self.noise_std, rng)
 
     def read(self, model: mujoco.MjModel, data: mujoco.MjData, rng: np.random.Generator,
-             in_hand_displacement: Callable[[np.ndarray], np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
-        """(RGB image, indentation); ``in_hand_displacement`` maps world points on the plug to how far they
-        moved in hand since the grasp, which moves the markers."""
+             gel_displacement: Callable[[np.ndarray], np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+        """(RGB image, indentation); ``gel_displacement`` maps world points on the plug to how far the gel
+        touching them moved since the grasp, which moves the markers."""
         depth, hit, hits = self._contact(model, data)
-        shear = self._shear_field_m(data, hit, hits, in_hand_displacement) if self.cfg.marker_pitch_m > 0 else None
+        shear = self._shear_field_m(data, hit, hits, gel_displacement) if self.cfg.marker_pitch_m > 0 else None
         return self.shade(depth, rng, shear), depth
 
 

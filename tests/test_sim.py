@@ -181,29 +181,60 @@ def test_gel_shear_shows_in_the_tactile_markers_once_in_contact():
         demo.reset(obs, info)
         slides = [env.model.jnt_qposadr[j] for j in range(env.model.njnt)
                   if env.model.joint(j).name.startswith("plug_shear")]
-        first, change, slip = obs["tactile_left"].astype(float), {}, 0.0
+        first, change, shear = obs["tactile_left"].astype(float), {}, 0.0
         while True:
             step = demo.act(obs, info)
             obs, _, terminated, truncated, info = env.step(step.action)
             change.setdefault(step.phase, []).append(np.abs(obs["tactile_left"] - first).mean())
-            slip = max([slip, *np.abs(env.data.qpos[slides])])
+            shear = max([shear, *np.abs(env.data.qpos[slides])])
             if terminated or truncated:
                 break
         env.close()
         assert info["success"]
-        return {phase: float(np.mean(v)) for phase, v in change.items()}, slip
+        return {phase: float(np.mean(v)) for phase, v in change.items()}, shear
 
     # Without F/T noise the demonstrator's force-switched path is the same in both simulators.
     quiet = SimConfig(noise=dataclasses.replace(SimConfig().noise, force_std_n=0.0, torque_std_nm=0.0))
-    sheared, slip = tactile_change(quiet)
+    sheared, shear = tactile_change(quiet)
     stiff = PhysicsConfig(grasp_tilt_stiffness_nm_per_rad=2.0, grasp_shear_stiffness_n_per_m=float("inf"))
     plain = TactileConfig(marker_pitch_m=0.0)
-    rigid, no_slip = tactile_change(dataclasses.replace(quiet, physics=stiff, tactile=plain))
-    assert slip > 5e-5 and no_slip == 0  # 1-2 N of contact over 1e4 N/m moves the plug ~0.1 mm in hand
+    rigid, no_shear = tactile_change(dataclasses.replace(quiet, physics=stiff, tactile=plain))
+    assert shear > 5e-5 and no_shear == 0  # 1-2 N of contact over 1e4 N/m moves the plug ~0.1 mm in hand
     assert sheared["alignment"] > 1.3 * sheared["approach"]
     assert rigid["alignment"] < 1.15 * rigid["approach"]  # the rigid grasp's contact hardly shows
     with pytest.raises(ValueError, match="grasp_shear_stiffness"):
         PhysicsConfig(grasp_shear_stiffness_n_per_m=0.0)
+
+
+def test_a_slipped_plug_moves_its_imprint_and_the_aligned_pose_but_not_the_markers():
+    """Slip is the housing sliding over the gels: the imprint and the pose the plug must be aligned to move
+    with it, while the gel (and its markers) relaxes back to rest."""
+    from cdp_sim.config import PhysicsConfig, SimConfig
+    never_slips = InsertionEnv("te_mini_umnl_4").model
+    assert not [j for j in range(never_slips.njnt) if never_slips.joint(j).name.startswith("plug_slip")]
+    env = InsertionEnv("te_mini_umnl_4", SimConfig(physics=PhysicsConfig(grasp_slip_force_n=1.5)))
+    obs, info = env.reset(seed=0)
+    slip_x = env.model.jnt_qposadr[mujoco.mj_name2id(env.model, mujoco.mjtObj.mjOBJ_JOINT, "plug_slip_x")]
+    env.data.qpos[slip_x] += 0.0005
+    mujoco.mj_forward(env.model, env.data)
+    pad = env.pads["left"]
+    depth, hit, hits = pad._contact(env.model, env.data)
+    assert np.abs(depth - obs["tactile_left_depth"]).max() > 1e-4  # the imprint's edge moved
+    assert np.abs(env._gel_displacement(hits)).max() < 2e-5  # the gel did not
+    moved = env._compute_privileged()["aligned_tcp_xy_m"]
+    assert moved[0] == pytest.approx(info["privileged"]["aligned_tcp_xy_m"][0] - 0.0005, abs=1e-9)
+    with pytest.raises(ValueError, match="grasp_slip_force_n"):
+        PhysicsConfig(grasp_slip_force_n=0.0)
+
+
+def test_demonstrator_follows_a_plug_that_slips_up_the_fingers():
+    """A grip weaker than the insertion force lets the plug slide up in hand as it is pressed home; the
+    demonstrator's mated height follows it, and it still inserts."""
+    from cdp_sim.config import PhysicsConfig, SimConfig
+    env = InsertionEnv("te_mini_umnl_4", SimConfig(physics=PhysicsConfig(grasp_slip_force_n=1.0)))
+    result = run_episode(env, ScriptedDemonstrator(env.cfg.controller), 0)
+    assert result.success
+    assert env._slip_m()[2] > 3e-4
 
 
 def test_env_passes_gymnasium_checker():
