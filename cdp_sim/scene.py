@@ -40,6 +40,7 @@ SHEAR_DAMPING_RATIO = 1.0
 # under 1 N; this stiff reference holds it to ~1 µm over an episode (measured, TE 4-pos, 6 N limit).
 SLIP_SOLREF = "0.001 1"
 SLIP_SOLIMP = "0.9999 0.9999 0.001"
+PAD_AXES = (("x", "1 0 0"), ("z", "0 0 1"))  # the in-hand slides' axes, along the pad surface
 
 
 @dataclass(frozen=True)
@@ -190,9 +191,6 @@ def _plug_geoms(spec: ConnectorSpec) -> list[str]:
             geoms.append(_box(f"plug_rib_{side}{i}", (x * MM, sign * (D / 2 + 0.125 * MM), (rib_z0 + H) / 2),
                               (0.4 * MM, 0.125 * MM, (H - rib_z0) / 2), rgba, VISUAL_BITS, PLUG_GROUP))
     return geoms
-
-
-PAD_AXES = (("x", "1 0 0"), ("z", "0 0 1"))
 
 
 def _shear_joints(cfg: SimConfig) -> str:
