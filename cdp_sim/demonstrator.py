@@ -44,6 +44,10 @@ class DemonstratorConfig:
     # The thresholds act on the median Fz of the wrench samples in this window before each step.
     force_filter_window_s: float = 0.006
     perturbation_std_m: float = 0.0  # lateral noise on the executed increment, per axis and step, before insertion
+    # Centre the plug's actual tip over the socket rather than put the hand at the upright plug's aligned
+    # pose. On a grasp soft enough for the plug to tilt in hand the two differ by that tilt, which the
+    # wrench barely shows and the fingertip gels do.
+    align_actual_tip: bool = False
 
     def __post_init__(self) -> None:
         if self.perturbation_std_m < 0:
@@ -73,6 +77,7 @@ class ScriptedDemonstrator:
         self.dt_s = 1.0 / controller.policy_rate_hz
         self.phase = PHASES[0]
         self._aligned_xy = np.zeros(2)
+        self._tip_error_xy = np.zeros(2)
         self._mated_z = 0.0
         self._noise = np.random.default_rng(0)
 
@@ -82,8 +87,10 @@ class ScriptedDemonstrator:
         self._read_privileged(info)
 
     def _read_privileged(self, info: dict) -> None:
-        self._aligned_xy = np.asarray(info["privileged"]["aligned_tcp_xy_m"], dtype=float)
-        self._mated_z = float(info["privileged"]["mated_tcp_z_m"])
+        privileged = info["privileged"]
+        self._aligned_xy = np.asarray(privileged["aligned_tcp_xy_m"], dtype=float)
+        self._tip_error_xy = np.subtract(privileged["plug_tip_m"][:2], privileged["socket_xy_m"])
+        self._mated_z = float(privileged["mated_tcp_z_m"])
 
     def _filtered_fz(self, obs: dict, info: dict) -> float:
         if "wrench_samples" not in info:  # the first step: only the reset observation
@@ -118,7 +125,8 @@ class ScriptedDemonstrator:
         lateral_force = obs["wrench"][:2].astype(float)
         gain = c.align_gain if self.phase == "alignment" else c.insertion_align_gain
         guidance = np.clip(c.force_guidance_m_per_n * lateral_force, -c.force_guidance_max_m, c.force_guidance_max_m)
-        action[:2] = -gain * (tcp[:2] - self._aligned_xy) + guidance
+        error = self._tip_error_xy if c.align_actual_tip else tcp[:2] - self._aligned_xy
+        action[:2] = -gain * error + guidance
         if self.phase == "alignment":
             # Force control on z: put the compliant axis' target where its spring presses press_force_n.
             action[2] = (tcp[2] - c.press_force_n / self.stiffness_z) - target[2]
@@ -130,15 +138,16 @@ class ScriptedDemonstrator:
 
 def make_scripted_controller(env, argument: str | None) -> ScriptedDemonstrator:
     """Controller factory registered as ``scripted`` (see ``cdp_data.controllers``). The argument,
-    if any, overrides ``DemonstratorConfig`` fields: ``scripted:perturbation_std_m=0.0003,align_gain=0.4``."""
+    if any, overrides ``DemonstratorConfig`` fields with JSON values:
+    ``scripted:perturbation_std_m=0.0003,align_actual_tip=true``."""
     overrides = {}
     for item in filter(None, (argument or "").split(",")):
         name, sep, value = item.partition("=")
         if not sep:
-            raise ValueError(f"expected FIELD=NUMBER, got '{item}'")
+            raise ValueError(f"expected FIELD=VALUE, got '{item}'")
         try:
-            overrides[name] = float(value)
-        except ValueError:
-            raise ValueError(f"'{name}' needs a number, got '{value}'") from None
+            overrides[name] = json.loads(value)
+        except json.JSONDecodeError:
+            raise ValueError(f"'{name}' needs a JSON value (a number, true or false), got '{value}'") from None
     return ScriptedDemonstrator(env.cfg.controller,
                                 dataclass_from_dict(DemonstratorConfig, overrides, "scripted controller"))

@@ -183,7 +183,7 @@ class InsertionEnv(gym.Env):
         aligned_xy = socket_xy - tip_upright[:2]
         mated_z = -self.layout.mating_depth_m - tip_upright[2]
         return {"socket_xy_m": socket_xy.tolist(), "aligned_tcp_xy_m": aligned_xy.tolist(),
-                "mated_tcp_z_m": float(mated_z)}
+                "mated_tcp_z_m": float(mated_z), "plug_tip_m": self._tip_true().tolist()}
 
     # ----------------------------------------------------------------- stepping
     def step(self, action):
@@ -219,8 +219,7 @@ class InsertionEnv(gym.Env):
             "applied_action": applied.astype(np.float32),
             "sample_times_s": times, "wrench_samples": wrench.astype(np.float32),
             "tcp_samples": tcp_measured.astype(np.float32),
-            "privileged": {**self._privileged, "plug_tip_m": self._tip_true().tolist(),
-                           "max_penetration_m": self._max_penetration_m,
+            "privileged": {**self._privileged, "max_penetration_m": self._max_penetration_m,
                            "max_wall_penetration_m": self._max_wall_penetration_m,
                            "slip_m": self._slip_m()[[0, 2]].tolist()},
         }
