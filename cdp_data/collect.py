@@ -2,11 +2,14 @@
 
 A run directory holds ``<connector>_s<seed>.mcap`` files and ``index.json`` (rewritten atomically
 after every finished episode). Rerunning the same command skips finished episodes; an episode cut
-short by a crash is left as ``*.mcap.partial`` and is recorded again.
+short by a crash is left as ``*.mcap.partial`` and is recorded again. A rerun that asks for another
+controller or other simulator settings than the finished episodes were recorded with is refused, so a
+run never mixes the two.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 from collections.abc import Callable, Iterator
@@ -15,8 +18,10 @@ from dataclasses import dataclass
 from multiprocessing import get_context
 from pathlib import Path
 
+from cdp_data.errors import EpisodeFileError
 from cdp_data.mcap_writer import EPISODE_METADATA, PARTIAL_SUFFIX
 from cdp_sim.config import SimConfig
+from cdp_sim.tomlconfig import dataclass_to_dict
 
 INDEX_NAME = "index.json"
 
@@ -38,6 +43,14 @@ def plan_jobs(connectors: list[str], episodes: int, seed: int, controller: str) 
     return [Job(c, seed + i, controller) for c in connectors for i in range(episodes)]
 
 
+def _settings_hash(sim_config: dict) -> str:
+    return hashlib.sha256(json.dumps(sim_config, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def sim_config_hash(cfg: SimConfig) -> str:
+    return _settings_hash(dataclass_to_dict(cfg))
+
+
 def _row_from_file(path: Path) -> dict | None:
     from mcap.reader import make_reader
 
@@ -48,7 +61,8 @@ def _row_from_file(path: Path) -> dict | None:
                     m = record.metadata
                     return {"file": path.name, "connector": m["connector"], "seed": int(m["seed"]),
                             "controller": m["controller"], "success": m["outcome"] == "success",
-                            "termination_reason": m["termination_reason"], "duration_s": float(m["duration_s"])}
+                            "termination_reason": m["termination_reason"], "duration_s": float(m["duration_s"]),
+                            "sim_config_hash": _settings_hash(json.loads(m["sim_config"]))}
     except Exception:  # an unreadable leftover is simply recorded again
         return None
     return None
@@ -65,8 +79,9 @@ class RunIndex:
                 self.rows = {r["file"]: r for r in json.loads(self.path.read_text())["episodes"]}
             except (json.JSONDecodeError, KeyError, TypeError):
                 self.rows = {}
-        for mcap in out.glob("*.mcap"):  # finished files the index missed (killed right after the rename)
-            if mcap.name not in self.rows and (row := _row_from_file(mcap)):
+        # Finished files the index missed (killed right after the rename) or indexed without their settings.
+        for mcap in out.glob("*.mcap"):
+            if "sim_config_hash" not in self.rows.get(mcap.name, {}) and (row := _row_from_file(mcap)):
                 self.rows[mcap.name] = row
         self.rows = {name: r for name, r in self.rows.items() if (out / name).is_file()}
 
@@ -107,11 +122,20 @@ def record_episode(job: Job, out: Path, cfg: SimConfig) -> dict:
     return {"file": job.filename, "connector": result.connector, "seed": result.seed, "controller": job.controller,
             "success": result.success, "termination_reason": result.termination_reason,
             "duration_s": round(result.duration_s, 4), "peak_fz_n": round(result.peak_fz_n, 4),
-            "wall_s": round(result.wall_s, 4)}
+            "wall_s": round(result.wall_s, 4), "sim_config_hash": sim_config_hash(cfg)}
 
 
-def pending_jobs(jobs: list[Job], out: Path, index: RunIndex) -> tuple[list[Job], list[Path]]:
+def pending_jobs(jobs: list[Job], out: Path, index: RunIndex, cfg: SimConfig) -> tuple[list[Job], list[Path]]:
     """Jobs still to run, and leftover partial files from an interrupted run (to be redone)."""
+    settings = sim_config_hash(cfg)
+    for job in jobs:
+        row = index.rows.get(job.filename)
+        if row and row["controller"] != job.controller:
+            raise EpisodeFileError(out / job.filename, f"recorded with controller '{row['controller']}', not "
+                                   f"'{job.controller}'; record this run into another --out")
+        if row and row.get("sim_config_hash") != settings:
+            raise EpisodeFileError(out / job.filename, "recorded with other simulator settings (--config) than "
+                                   "this run's; record this run into another --out")
     todo = [j for j in jobs if j.filename not in index.rows]
     stale = [out / (j.filename + PARTIAL_SUFFIX) for j in todo if (out / (j.filename + PARTIAL_SUFFIX)).exists()]
     return todo, stale

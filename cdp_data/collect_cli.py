@@ -65,7 +65,7 @@ def _collect(names: list[str], episodes: int, seed: int, out: Path, workers: int
     out.mkdir(parents=True, exist_ok=True)
     index = RunIndex(out)
     jobs = plan_jobs(names, episodes, seed, controller)
-    todo, stale = pending_jobs(jobs, out, index)
+    todo, stale = pending_jobs(jobs, out, index, cfg)
     if len(todo) < len(jobs):
         click.echo(f"resuming: {len(jobs) - len(todo)} of {len(jobs)} episodes already recorded in {out}")
     for path in stale:

@@ -189,10 +189,11 @@ class Study:
 
         out.mkdir(parents=True, exist_ok=True)
         index = RunIndex(out)
-        todo, _ = pending_jobs(plan_jobs(list(connectors), episodes, seed, controller), out, index)
+        sim = SimConfig()
+        todo, _ = pending_jobs(plan_jobs(list(connectors), episodes, seed, controller), out, index, sim)
         start = time.perf_counter()
         with _one_thread_per_worker(self.cfg.workers):
-            for n, _row in enumerate(run_jobs(todo, out, SimConfig(), self.cfg.workers, index.add), 1):
+            for n, _row in enumerate(run_jobs(todo, out, sim, self.cfg.workers, index.add), 1):
                 if n % 10 == 0 or n == len(todo):
                     eta = (time.perf_counter() - start) / n * (len(todo) - n)
                     self.log(f"  {out.name}: {n}/{len(todo)} episodes, ETA {eta:.0f} s")

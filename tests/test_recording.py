@@ -264,3 +264,31 @@ def test_parallel_workers_record_the_same_files_as_one_process(tmp_path):
     serial = {p.name: p.read_bytes() for p in (tmp_path / "serial").glob("*.mcap")}
     parallel = {p.name: p.read_bytes() for p in (tmp_path / "parallel").glob("*.mcap")}
     assert len(serial) == 3 and serial == parallel  # same seed, same episode, bit for bit
+
+
+def test_collector_refuses_to_resume_a_run_with_another_controller_or_simulator(tmp_path):
+    import json
+
+    from click.testing import CliRunner
+
+    from cdp_data.collect_cli import main as collect_main
+
+    out = tmp_path / "run"
+    args = ["--connector", "te_mini_umnl_4", "--episodes", "1", "--seed", "11", "--out", str(out)]
+    assert CliRunner().invoke(collect_main, args).exit_code == 0
+    episode = out / "te_mini_umnl_4_s000011.mcap"
+    before = episode.read_bytes()
+    softer = tmp_path / "sim.toml"
+    softer.write_text("[physics]\ngrasp_tilt_stiffness_nm_per_rad = 0.1\n")
+    for extra, problem in ((["--controller", "scripted:align_gain=0.4"], "recorded with controller 'scripted', not"),
+                           (["--config", str(softer)], "recorded with other simulator settings")):
+        result = CliRunner().invoke(collect_main, [*args, "--episodes", "2", *extra])
+        errors = [line for line in result.output.splitlines() if "error" in line]
+        assert result.exit_code == 2 and "Traceback" not in result.output
+        assert len(errors) == 1 and f"cdp-collect: error: {episode}: {problem}" in errors[0], result.output
+    assert episode.read_bytes() == before and not (out / "te_mini_umnl_4_s000012.mcap").exists()
+    index = json.loads((out / "index.json").read_text())
+    for row in index["episodes"]:  # an index written before the settings were kept: read from the file
+        del row["sim_config_hash"]
+    (out / "index.json").write_text(json.dumps(index))
+    assert "resuming: 1 of 1 episodes" in CliRunner().invoke(collect_main, args).output
