@@ -113,6 +113,14 @@ class RandomizationConfig:
     grasp_tilt_deg: float = 1.0  # in-hand rotation about the pad normal
     light_jitter: float = 0.15  # relative change of light intensity
     colour_jitter: float = 0.04  # absolute change of housing and table RGB
+    # Housing and socket brightness scaled by a factor drawn in this range (1 = the connector's own colour).
+    # Trained on light housings only, the wrist-camera encoder cannot find a dark one (zero-shot TE black).
+    housing_brightness: tuple[float, float] = (1.0, 1.0)
+
+    def __post_init__(self) -> None:
+        low, high = self.housing_brightness
+        if not 0 < low <= high:
+            raise ValueError("randomization: housing_brightness must be [low, high] with 0 < low <= high")
 
 
 @dataclass(frozen=True)

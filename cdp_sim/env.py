@@ -36,6 +36,7 @@ class EpisodeDraw:
     grasp_tilt_rad: float  # in-hand rotation about the pad normal (y)
     light_scale: float
     colour_shift: tuple[float, float, float]
+    housing_brightness: float = 1.0
 
     def as_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -101,7 +102,7 @@ class InsertionEnv(gym.Env):
     # ----------------------------------------------------------------- episode setup
     def _draw_episode(self, rng: np.random.Generator) -> EpisodeDraw:
         r = self.cfg.randomization
-        return EpisodeDraw(
+        draw = EpisodeDraw(
             socket_offset_m=tuple(rng.uniform(-r.socket_offset_xy_m, r.socket_offset_xy_m, 2).tolist()),
             grasp_across_m=float(rng.uniform(-r.grasp_offset_across_m, r.grasp_offset_across_m)),
             grasp_along_m=float(rng.uniform(-r.grasp_offset_along_m, r.grasp_offset_along_m)),
@@ -109,6 +110,8 @@ class InsertionEnv(gym.Env):
             light_scale=float(1.0 + rng.uniform(-r.light_jitter, r.light_jitter)),
             colour_shift=tuple(rng.uniform(-r.colour_jitter, r.colour_jitter, 3).tolist()),
         )
+        low, high = r.housing_brightness  # drawn only when randomized, so the other draws and the noise keep their seeds
+        return dataclasses.replace(draw, housing_brightness=float(rng.uniform(low, high)) if high > low else low)
 
     def _apply_draw(self, draw: EpisodeDraw) -> None:
         m = self.model
@@ -118,7 +121,7 @@ class InsertionEnv(gym.Env):
         m.light_diffuse[:] = np.clip(self._nominal_light * draw.light_scale, 0, 1)
         m.geom_rgba[:] = self._nominal_rgba
         m.geom_rgba[self._jittered_geoms, :3] = np.clip(
-            self._nominal_rgba[self._jittered_geoms, :3] + np.array(draw.colour_shift), 0, 1)
+            self._nominal_rgba[self._jittered_geoms, :3] * draw.housing_brightness + np.array(draw.colour_shift), 0, 1)
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)

@@ -120,6 +120,30 @@ def test_same_seed_gives_identical_observations():
     assert not np.array_equal(a[0]["wrist_rgb"], c[0]["wrist_rgb"])
 
 
+def test_housing_brightness_darkens_the_connector_and_leaves_the_other_draws_alone():
+    from cdp_sim.config import RandomizationConfig, SimConfig
+
+    def first_frame(randomization):
+        env = InsertionEnv("te_mini_umnl_6", SimConfig(randomization=randomization))
+        obs, info = env.reset(seed=3)
+        plug = env.model.geom("plug_housing").rgba[:3].copy()
+        env.close()
+        return obs["wrist_rgb"].astype(float), info["draw"], plug
+
+    own, own_draw, own_rgba = first_frame(RandomizationConfig())
+    dark, dark_draw, dark_rgba = first_frame(RandomizationConfig(housing_brightness=(0.15, 0.15)))
+    drawn, drawn_draw, _ = first_frame(RandomizationConfig(housing_brightness=(0.1, 1.0)))
+    assert own_draw["housing_brightness"] == 1.0 and dark_draw["housing_brightness"] == 0.15
+    assert 0.1 <= drawn_draw["housing_brightness"] <= 1.0
+    for key in ("socket_offset_m", "grasp_across_m", "colour_shift"):
+        assert own_draw[key] == dark_draw[key] == drawn_draw[key]
+    np.testing.assert_allclose(dark_rgba, np.clip((own_rgba - own_draw["colour_shift"]) * 0.15
+                                                  + own_draw["colour_shift"], 0, 1), atol=1e-6)
+    assert dark.mean() < own.mean() - 20  # the housings fill much of the wrist view
+    with pytest.raises(ValueError, match="housing_brightness"):
+        RandomizationConfig(housing_brightness=(0.5, 0.2))
+
+
 def test_perturbed_demonstrator_records_its_own_action_and_still_inserts():
     """DART-style demos: the robot is sent a laterally perturbed increment, the recording keeps the
     expert's; the perturbation is drawn from the episode seed and stops once the plug is inserting."""
