@@ -261,6 +261,34 @@ def test_demonstrator_follows_a_plug_that_slips_up_the_fingers():
     assert env._slip_m()[2] > 3e-4
 
 
+def test_demonstrator_can_centre_the_tilted_tip_instead_of_the_upright_one():
+    """On a soft gel twist the plug tilts in hand under contact; ``align_actual_tip`` centres the tip itself."""
+    from cdp_sim.config import PhysicsConfig, SimConfig
+
+    env = InsertionEnv("te_mini_umnl_4", SimConfig(physics=PhysicsConfig(grasp_tilt_stiffness_nm_per_rad=0.1)))
+
+    def tip_error_in_alignment(argument):
+        demo = make_scripted_controller(env, argument)
+        obs, info = env.reset(seed=4)
+        demo.reset(obs, info)
+        errors = []
+        for _ in range(60):
+            step = demo.act(obs, info)
+            obs, _, terminated, truncated, info = env.step(step.action)
+            if demo.phase == "alignment":
+                p = info["privileged"]
+                errors.append(np.abs(np.subtract(p["plug_tip_m"][:2], p["socket_xy_m"])).max())
+            if terminated or truncated:
+                break
+        return info["success"], np.median(errors[-3:])
+
+    upright_success, upright_error = tip_error_in_alignment("")
+    actual_success, actual_error = tip_error_in_alignment("align_actual_tip=true")
+    assert actual_success and actual_error < 0.5 * upright_error, (upright_error, actual_error)
+    with pytest.raises(ValueError, match="needs a JSON value"):
+        make_scripted_controller(env, "align_actual_tip=yes")
+
+
 def test_env_passes_gymnasium_checker():
     env = InsertionEnv("usb_a")
     with warnings.catch_warnings():
