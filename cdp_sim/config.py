@@ -114,7 +114,8 @@ class RandomizationConfig:
     light_jitter: float = 0.15  # relative change of light intensity
     colour_jitter: float = 0.04  # absolute change of housing and table RGB
     # Housing and socket brightness scaled by a factor drawn in this range (1 = the connector's own colour).
-    # Trained on light housings only, the wrist-camera encoder cannot find a dark one (zero-shot TE black).
+    # Measured on TE 6-pos (100 DART demos, ContactDP 30 epochs, 50 episodes each): [0.1, 1] left zero-shot
+    # TE black where it was (7 against 6 successes) and cost in-domain success (8 against 37).
     housing_brightness: tuple[float, float] = (1.0, 1.0)
 
     def __post_init__(self) -> None:
