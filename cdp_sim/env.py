@@ -110,7 +110,8 @@ class InsertionEnv(gym.Env):
             light_scale=float(1.0 + rng.uniform(-r.light_jitter, r.light_jitter)),
             colour_shift=tuple(rng.uniform(-r.colour_jitter, r.colour_jitter, 3).tolist()),
         )
-        low, high = r.housing_brightness  # drawn only when randomized, so the other draws and the noise keep their seeds
+        # Drawn only when randomized, so that the other draws and the noise keep their seeds.
+        low, high = r.housing_brightness
         return dataclasses.replace(draw, housing_brightness=float(rng.uniform(low, high)) if high > low else low)
 
     def _apply_draw(self, draw: EpisodeDraw) -> None:

@@ -1,3 +1,4 @@
+import json
 import os
 import signal
 import subprocess
@@ -267,8 +268,6 @@ def test_parallel_workers_record_the_same_files_as_one_process(tmp_path):
 
 
 def test_collector_refuses_to_resume_a_run_with_another_controller_or_simulator(tmp_path):
-    import json
-
     from click.testing import CliRunner
 
     from cdp_data.collect_cli import main as collect_main
