@@ -193,7 +193,7 @@ def _plug_geoms(spec: ConnectorSpec) -> list[str]:
     return geoms
 
 
-def _shear_joints(cfg: SimConfig) -> str:
+def _pad_slide_joints(cfg: SimConfig) -> str:
     """Slides along the pad surface (x, z): the gels' elastic shear (none for a rigid grasp) and, in series,
     the housing slipping over the gels (dry friction, only where the grasp can slip)."""
     k, slip = cfg.physics.grasp_shear_stiffness_n_per_m, cfg.physics.grasp_slip_force_n
@@ -253,7 +253,7 @@ def _gripper_xml(spec: ConnectorSpec, cfg: SimConfig, layout: SceneLayout) -> st
         <site name="ft" pos="0 0 {palm_z + 10 * MM:.6g}" size="0.002" group="2"/>
         {chr(10).join('        ' + p for p in parts)}
         <body name="plug" pos="{_f(*tip)}" gravcomp="1">
-          {_shear_joints(cfg)}
+          {_pad_slide_joints(cfg)}
           <joint name="plug_tilt" type="hinge" axis="0 1 0" pos="0 0 {-tip[2]:.6g}"
                  stiffness="{cfg.physics.grasp_tilt_stiffness_nm_per_rad:.6g}" damping="{TILT_DAMPING_NMS_PER_RAD}"
                  armature="{TILT_ARMATURE_KG_M2}"/>
