@@ -14,14 +14,13 @@ with the expert's correction from there.
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
 from dataclasses import dataclass
 
 import numpy as np
 
 from cdp_sim.config import ControllerConfig
-from cdp_sim.tomlconfig import dataclass_from_dict
+from cdp_sim.tomlconfig import dataclass_from_dict, table_digest
 
 PHASES = ("approach", "alignment", "insertion")
 
@@ -67,7 +66,7 @@ class ScriptedDemonstrator:
     def describe(self) -> dict:
         """What an episode file records about its controller."""
         cfg = dataclasses.asdict(self.cfg)
-        digest = hashlib.sha256(json.dumps(cfg, sort_keys=True).encode()).hexdigest()[:16]
+        digest = table_digest(cfg)
         thresholds = {k: cfg[k] for k in ("contact_force_n", "release_force_n", "mated_margin_m")}
         return {"controller": self.name, "config_hash": digest, "thresholds": thresholds, "config": cfg}
 

@@ -102,17 +102,17 @@ class InsertionEnv(gym.Env):
     # ----------------------------------------------------------------- episode setup
     def _draw_episode(self, rng: np.random.Generator) -> EpisodeDraw:
         r = self.cfg.randomization
-        draw = EpisodeDraw(
+        low, high = r.housing_brightness
+        return EpisodeDraw(
             socket_offset_m=tuple(rng.uniform(-r.socket_offset_xy_m, r.socket_offset_xy_m, 2).tolist()),
             grasp_across_m=float(rng.uniform(-r.grasp_offset_across_m, r.grasp_offset_across_m)),
             grasp_along_m=float(rng.uniform(-r.grasp_offset_along_m, r.grasp_offset_along_m)),
             grasp_tilt_rad=float(np.deg2rad(rng.uniform(-r.grasp_tilt_deg, r.grasp_tilt_deg))),
             light_scale=float(1.0 + rng.uniform(-r.light_jitter, r.light_jitter)),
             colour_shift=tuple(rng.uniform(-r.colour_jitter, r.colour_jitter, 3).tolist()),
+            # Drawn last and only when randomized, so that the other draws and the noise keep their seeds.
+            housing_brightness=float(rng.uniform(low, high)) if high > low else low,
         )
-        # Drawn only when randomized, so that the other draws and the noise keep their seeds.
-        low, high = r.housing_brightness
-        return dataclasses.replace(draw, housing_brightness=float(rng.uniform(low, high)) if high > low else low)
 
     def _apply_draw(self, draw: EpisodeDraw) -> None:
         m = self.model

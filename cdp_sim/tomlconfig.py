@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import dataclasses
+import hashlib
+import json
 import tomllib
 import types
 import typing
@@ -94,6 +96,11 @@ def _coerce(hint: Any, value: Any, source: str, key: str) -> Any:
 def dataclass_to_dict(obj: Any) -> dict[str, Any]:
     """The TOML-ready table of a config (tuples become arrays)."""
     return _plain(dataclasses.asdict(obj))
+
+
+def table_digest(table: dict[str, Any]) -> str:
+    """16 hex digits of SHA-256 over a config table's sorted JSON: equal settings, equal digests."""
+    return hashlib.sha256(json.dumps(table, sort_keys=True).encode()).hexdigest()[:16]
 
 
 def _plain(value: Any) -> Any:
