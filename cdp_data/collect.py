@@ -9,7 +9,6 @@ run never mixes the two.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 from collections.abc import Callable, Iterator
@@ -21,7 +20,7 @@ from pathlib import Path
 from cdp_data.errors import EpisodeFileError
 from cdp_data.mcap_writer import EPISODE_METADATA, PARTIAL_SUFFIX
 from cdp_sim.config import SimConfig
-from cdp_sim.tomlconfig import dataclass_to_dict
+from cdp_sim.tomlconfig import dataclass_from_dict, dataclass_to_dict, table_digest
 
 INDEX_NAME = "index.json"
 
@@ -43,12 +42,8 @@ def plan_jobs(connectors: list[str], episodes: int, seed: int, controller: str) 
     return [Job(c, seed + i, controller) for c in connectors for i in range(episodes)]
 
 
-def _settings_hash(sim_config: dict) -> str:
-    return hashlib.sha256(json.dumps(sim_config, sort_keys=True).encode()).hexdigest()[:16]
-
-
 def sim_config_hash(cfg: SimConfig) -> str:
-    return _settings_hash(dataclass_to_dict(cfg))
+    return table_digest(dataclass_to_dict(cfg))
 
 
 def _row_from_file(path: Path) -> dict | None:
@@ -61,11 +56,22 @@ def _row_from_file(path: Path) -> dict | None:
                     m = record.metadata
                     return {"file": path.name, "connector": m["connector"], "seed": int(m["seed"]),
                             "controller": m["controller"], "success": m["outcome"] == "success",
-                            "termination_reason": m["termination_reason"], "duration_s": float(m["duration_s"]),
-                            "sim_config_hash": _settings_hash(json.loads(m["sim_config"]))}
+                            "termination_reason": m["termination_reason"], "duration_s": float(m["duration_s"])}
     except Exception:  # an unreadable leftover is simply recorded again
         return None
     return None
+
+
+def _recorded_sim_config(path: Path) -> SimConfig | None:
+    """The simulator settings an episode file was recorded with (fields added since at their defaults)."""
+    from mcap.reader import make_reader
+
+    try:
+        with path.open("rb") as f:
+            m = next(r.metadata for r in make_reader(f).iter_metadata() if r.name == EPISODE_METADATA)
+        return dataclass_from_dict(SimConfig, json.loads(m["sim_config"]), str(path))
+    except Exception:  # unreadable, or settings this version no longer knows
+        return None
 
 
 class RunIndex:
@@ -79,9 +85,8 @@ class RunIndex:
                 self.rows = {r["file"]: r for r in json.loads(self.path.read_text())["episodes"]}
             except (json.JSONDecodeError, KeyError, TypeError):
                 self.rows = {}
-        # Finished files the index missed (killed right after the rename) or indexed without their settings.
-        for mcap in out.glob("*.mcap"):
-            if "sim_config_hash" not in self.rows.get(mcap.name, {}) and (row := _row_from_file(mcap)):
+        for mcap in out.glob("*.mcap"):  # finished files the index missed (killed right after the rename)
+            if mcap.name not in self.rows and (row := _row_from_file(mcap)):
                 self.rows[mcap.name] = row
         self.rows = {name: r for name, r in self.rows.items() if (out / name).is_file()}
 
@@ -129,13 +134,18 @@ def pending_jobs(jobs: list[Job], out: Path, index: RunIndex, cfg: SimConfig) ->
     """Jobs still to run, and leftover partial files from an interrupted run (to be redone)."""
     settings = sim_config_hash(cfg)
     for job in jobs:
-        row = index.rows.get(job.filename)
-        if row and row["controller"] != job.controller:
+        if not (row := index.rows.get(job.filename)):
+            continue
+        if row["controller"] != job.controller:
             raise EpisodeFileError(out / job.filename, f"recorded with controller '{row['controller']}', not "
                                    f"'{job.controller}'; record this run into another --out")
-        if row and row.get("sim_config_hash") != settings:
-            raise EpisodeFileError(out / job.filename, "recorded with other simulator settings (--config) than "
-                                   "this run's; record this run into another --out")
+        # The index's digest is the fast check; where it is missing or from an older config layout, the
+        # file's own settings decide.
+        if row.get("sim_config_hash") != settings:
+            if _recorded_sim_config(out / job.filename) != cfg:
+                raise EpisodeFileError(out / job.filename, "recorded with other simulator settings (--config) "
+                                       "than this run's; record this run into another --out")
+            row["sim_config_hash"] = settings
     todo = [j for j in jobs if j.filename not in index.rows]
     stale = [out / (j.filename + PARTIAL_SUFFIX) for j in todo if (out / (j.filename + PARTIAL_SUFFIX)).exists()]
     return todo, stale

@@ -287,7 +287,10 @@ def test_collector_refuses_to_resume_a_run_with_another_controller_or_simulator(
         assert len(errors) == 1 and f"cdp-collect: error: {episode}: {problem}" in errors[0], result.output
     assert episode.read_bytes() == before and not (out / "te_mini_umnl_4_s000012.mcap").exists()
     index = json.loads((out / "index.json").read_text())
-    for row in index["episodes"]:  # an index written before the settings were kept: read from the file
-        del row["sim_config_hash"]
-    (out / "index.json").write_text(json.dumps(index))
-    assert "resuming: 1 of 1 episodes" in CliRunner().invoke(collect_main, args).output
+    # An index written before the settings were kept, or under an older config layout: the file decides.
+    for stale in ({}, {"sim_config_hash": "0" * 16}):
+        for row in index["episodes"]:
+            row.pop("sim_config_hash", None)
+            row.update(stale)
+        (out / "index.json").write_text(json.dumps(index))
+        assert "resuming: 1 of 1 episodes" in CliRunner().invoke(collect_main, args).output
