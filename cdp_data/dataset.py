@@ -4,7 +4,9 @@ Each item holds ``n_obs_steps`` observations ending at a frame and ``horizon`` a
 the first of them (as in Diffusion Policy), edge-padded at episode boundaries; ``action_is_pad``
 marks the padded actions. Window index arrays are computed once; images stay encoded in memory and
 are decoded when an item is fetched. Tactile items come with ``…_reference``: the episode's first
-tactile frame, for the policy's o(t) − o(0).
+tactile frame, for the policy's o(t) − o(0). Where the dataset has the simulator's
+``privileged.plug_in_hand``, items carry it for the observation steps, with the episode's first
+value as its ``…_reference`` (an auxiliary training target).
 """
 
 from __future__ import annotations
@@ -17,7 +19,7 @@ import numpy as np
 import pyarrow.parquet as pq
 import torch
 
-from cdp_data.shards import TACTILE, VECTOR_FEATURES, load_manifest
+from cdp_data.shards import PLUG_IN_HAND, TACTILE, load_manifest, vector_features
 
 
 def decode_image(payload: bytes) -> np.ndarray:
@@ -42,11 +44,12 @@ class WindowDataset(torch.utils.data.Dataset):
         missing = sorted(set(self.image_features) - set(available))
         if missing:
             raise KeyError(f"{self.root}: dataset has no feature {missing[0]} (has {', '.join(available)})")
-        columns = [*self.image_features, *VECTOR_FEATURES, "episode_index", "frame_index", "phase"]
+        vectors = vector_features(PLUG_IN_HAND in manifest["features"])
+        columns = [*self.image_features, *vectors, "episode_index", "frame_index", "phase"]
         tables = [pq.read_table(self.root / shard, columns=columns) for shard in manifest["shards"]]
         self._vectors = {name: np.concatenate([np.asarray(t.column(name).combine_chunks().flatten())
                                                .reshape(-1, n) for t in tables]).astype(np.float32)
-                         for name, n in VECTOR_FEATURES.items()}
+                         for name, n in vectors.items()}
         self._images = {name: [b for t in tables for b in t.column(name).to_pylist()] for name in self.image_features}
         self._phase = np.array([p for t in tables for p in t.column("phase").to_pylist()], dtype=object)
         episode_of_row = np.concatenate([t.column("episode_index").to_numpy() for t in tables])
@@ -85,6 +88,11 @@ class WindowDataset(torch.utils.data.Dataset):
     def __len__(self) -> int:
         return len(self.obs_index)
 
+    @property
+    def has_plug_in_hand(self) -> bool:
+        """Whether any row holds the simulator's in-hand plug pose (NaN where an episode has none)."""
+        return PLUG_IN_HAND in self._vectors and bool(np.isfinite(self._vectors[PLUG_IN_HAND]).any())
+
     def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
         obs, act = self.obs_index[i], self.action_index[i]
         item: dict[str, torch.Tensor] = {}
@@ -97,5 +105,8 @@ class WindowDataset(torch.utils.data.Dataset):
         item["observation.state"] = torch.from_numpy(self._vectors["observation.state"][obs])
         item["action"] = torch.from_numpy(self._vectors["action"][act])
         item["action_is_pad"] = torch.from_numpy(self.action_is_pad[i])
+        if PLUG_IN_HAND in self._vectors:
+            item[PLUG_IN_HAND] = torch.from_numpy(self._vectors[PLUG_IN_HAND][obs])
+            item[f"{PLUG_IN_HAND}_reference"] = torch.from_numpy(self._vectors[PLUG_IN_HAND][self.first_row[i]])
         item["episode_index"] = torch.tensor(int(self._episode_of_row[obs[-1]]))
         return item

@@ -252,7 +252,7 @@ def _add_stream(episode: Episode, key: str, items: list, topic: str) -> None:
     if key == "wrench":
         values = [(d.wrench.force.x, d.wrench.force.y, d.wrench.force.z,
                    d.wrench.torque.x, d.wrench.torque.y, d.wrench.torque.z) for _, d in items]
-    elif key in ("tcp_pose", "target_pose"):
+    elif key in ("tcp_pose", "target_pose", "plug_in_hand"):
         values = [(d.pose.position.x, d.pose.position.y, d.pose.position.z) for _, d in items]
     else:  # action
         values = [(d.vector.x, d.vector.y, d.vector.z) for _, d in items]

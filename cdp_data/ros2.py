@@ -76,13 +76,14 @@ def wrench_stamped(stamp_ns: int, frame_id: str, wrench: np.ndarray):
         wrench=t["geometry_msgs/msg/Wrench"](force=v(x=w[0], y=w[1], z=w[2]), torque=v(x=w[3], y=w[4], z=w[5])))
 
 
-def pose_stamped(stamp_ns: int, frame_id: str, position: np.ndarray):
+def pose_stamped(stamp_ns: int, frame_id: str, position: np.ndarray, quat_wxyz=(1.0, 0.0, 0.0, 0.0)):
     t = _types()
     p = [float(x) for x in position]
+    w, x, y, z = (float(v) for v in quat_wxyz)
     return t["geometry_msgs/msg/PoseStamped"](
         header=header(stamp_ns, frame_id),
         pose=t["geometry_msgs/msg/Pose"](position=t["geometry_msgs/msg/Point"](x=p[0], y=p[1], z=p[2]),
-                                         orientation=t["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=0.0, w=1.0)))
+                                         orientation=t["geometry_msgs/msg/Quaternion"](x=x, y=y, z=z, w=w)))
 
 
 def vector3_stamped(stamp_ns: int, frame_id: str, vector: np.ndarray):

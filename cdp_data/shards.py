@@ -8,8 +8,11 @@ Layout of a dataset directory::
 
 Columns follow LeRobot's naming. Images are stored encoded: the wrist camera as the JPEG recorded
 in the episode (not re-encoded), tactile pads as PNG (lossless, because the policy subtracts the
-first frame). Vectors are fixed-size lists of float32. Adding episodes writes new files only; the
-manifest is replaced atomically last, so an interrupted run leaves the previous dataset valid.
+first frame). Vectors are fixed-size lists of float32. ``privileged.plug_in_hand`` is the simulator's
+ground truth of where the plug tip sits in the gripper (a training target, never a policy input);
+it is NaN for episodes that do not record it, such as real robots' bags. Adding episodes writes new
+files only; the manifest is replaced atomically last, so an interrupted run leaves the previous
+dataset valid.
 """
 
 from __future__ import annotations
@@ -32,14 +35,20 @@ MANIFEST = "manifest.json"
 WRIST = "observation.images.wrist"
 TACTILE = ("observation.images.tactile_left", "observation.images.tactile_right")
 VECTOR_FEATURES = {"observation.wrench": 6, "observation.state": 6, "action": 3}
+PLUG_IN_HAND = "privileged.plug_in_hand"
 IMAGE_SOURCES = {WRIST: ("wrist_image", "jpeg"), TACTILE[0]: ("tactile_left_image", "png"),
                  TACTILE[1]: ("tactile_right_image", "png")}
 ROW_GROUP_ROWS = 256
 
 
-def arrow_schema(image_features: list[str]) -> pa.Schema:
+def vector_features(plug_in_hand: bool) -> dict[str, int]:
+    """The fixed-size float columns (name -> size) of a dataset with or without the in-hand ground truth."""
+    return {**VECTOR_FEATURES, PLUG_IN_HAND: 3} if plug_in_hand else VECTOR_FEATURES
+
+
+def arrow_schema(image_features: list[str], plug_in_hand: bool = True) -> pa.Schema:
     fields = [pa.field(name, pa.binary()) for name in image_features]
-    fields += [pa.field(name, pa.list_(pa.float32(), n)) for name, n in VECTOR_FEATURES.items()]
+    fields += [pa.field(name, pa.list_(pa.float32(), n)) for name, n in vector_features(plug_in_hand).items()]
     fields += [pa.field("timestamp", pa.float32()), pa.field("frame_index", pa.int64()),
                pa.field("episode_index", pa.int64()), pa.field("index", pa.int64()),
                pa.field("phase", pa.dictionary(pa.int32(), pa.string())),
@@ -85,6 +94,8 @@ def episode_columns(episode: Episode, seg: Segmentation, image_features: list[st
     columns["observation.wrench"] = steps.values("wrench").astype(np.float32)
     columns["observation.state"] = np.hstack([tcp, target]).astype(np.float32)
     columns["action"] = _actions(episode, steps).astype(np.float32)
+    columns[PLUG_IN_HAND] = (steps.values("plug_in_hand") if "plug_in_hand" in episode.series
+                             else np.full((len(steps), 3), np.nan)).astype(np.float32)
     columns["timestamp"] = ((seg.times_ns - seg.times_ns[0]) / 1e9).astype(np.float32)
     columns["frame_index"] = np.arange(len(seg.times_ns), dtype=np.int64)
     columns["phase"] = seg.phases
@@ -96,9 +107,9 @@ def _table(columns: dict, schema: pa.Schema, episode_index: int, first_index: in
     arrays = []
     for f in schema:
         name = f.name
-        if name in VECTOR_FEATURES:
+        if isinstance(f.type, pa.FixedSizeListType):
             flat = pa.array(np.asarray(columns[name], dtype=np.float32).ravel(), pa.float32())
-            arrays.append(pa.FixedSizeListArray.from_arrays(flat, VECTOR_FEATURES[name]))
+            arrays.append(pa.FixedSizeListArray.from_arrays(flat, f.type.list_size))
         elif name == "episode_index":
             arrays.append(pa.array(np.full(n, episode_index, dtype=np.int64)))
         elif name == "index":
@@ -158,7 +169,8 @@ class ShardWriter:
 
     def __init__(self, root: str | Path, rate_hz: float, image_features: list[str]):
         self.root = Path(root)
-        self.manifest = load_manifest(self.root) or {
+        existing = load_manifest(self.root)
+        self.manifest = existing or {
             "schema_version": SCHEMA_VERSION, "rate_hz": rate_hz, "features": {}, "stats": {},
             "episodes": [], "shards": []}
         if self.manifest["schema_version"] != SCHEMA_VERSION:
@@ -168,7 +180,9 @@ class ShardWriter:
             raise ValueError(f"{self.root / MANIFEST}: dataset rate is {self.manifest['rate_hz']} Hz, not {rate_hz} Hz")
         known = [f for f in self.manifest["features"] if f.startswith("observation.images.")]
         self.image_features = known or image_features
-        self.schema = arrow_schema(self.image_features)
+        # A dataset made before the column existed keeps its schema.
+        self.plug_in_hand = existing is None or PLUG_IN_HAND in existing["features"]
+        self.schema = arrow_schema(self.image_features, self.plug_in_hand)
         self._sources = {e["source"] for e in self.manifest["episodes"]}
         self._tables: list[pa.Table] = []
         self._new_episodes: list[dict] = []
@@ -234,7 +248,7 @@ class ShardWriter:
         manifest["features"] = {
             **{name: {"dtype": "image", "encoding": IMAGE_SOURCES[name][1], "shape": shapes[name]}
                for name in self.image_features},
-            **{name: {"dtype": "float32", "shape": [n]} for name, n in VECTOR_FEATURES.items()},
+            **{name: {"dtype": "float32", "shape": [n]} for name, n in vector_features(self.plug_in_hand).items()},
             "timestamp": {"dtype": "float32", "shape": [1]}, "phase": {"dtype": "string"},
             "connector": {"dtype": "string"}}
         manifest["stats"] = {k: v.as_dict() for k, v in self._stats.items()}

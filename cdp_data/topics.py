@@ -53,6 +53,8 @@ CONTRACT: dict[str, TopicSpec] = {s.key: s for s in (
               "commanded (dx, dy, dz) increment to the virtual target, m"),
     TopicSpec("phase", "/demonstrator/phase", ("std_msgs/msg/String",), "policy", False,
               "scripted demonstrator's phase (no header: stamped by log time)"),
+    TopicSpec("plug_in_hand", "/sim/plug_in_hand", ("geometry_msgs/msg/PoseStamped",), "policy", False,
+              "sim ground truth, absent from real bags: the plug tip's pose in the gripper frame, m"),
 )}
 
 

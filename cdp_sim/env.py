@@ -4,7 +4,8 @@ Actions are (dx, dy, dz) increments in metres to the hybrid controller's virtual
 policy step; between them the controller and the F/T run at ``controller_rate_hz``. Observations
 are what the real cell sees: wrist RGB, both tactile pads (image and gel indentation), the tared
 wrist wrench, the measured TCP position and the virtual target. ``info["privileged"]`` carries
-the sim-only truth (aligned pose, socket position) for the scripted demonstrator and for tests.
+the sim-only truth (aligned pose, socket position, the plug's pose in hand) for the scripted
+demonstrator, for tests and for auxiliary training targets.
 """
 
 from __future__ import annotations
@@ -186,8 +187,12 @@ class InsertionEnv(gym.Env):
         socket_xy = np.array(self.draw.socket_offset_m)
         aligned_xy = socket_xy - tip_upright[:2]
         mated_z = -self.layout.mating_depth_m - tip_upright[2]
+        in_hand_pos, in_hand_rot = self._plug_in_gripper()
+        in_hand_quat = np.empty(4)
+        mujoco.mju_mat2Quat(in_hand_quat, in_hand_rot.ravel())
         return {"socket_xy_m": socket_xy.tolist(), "aligned_tcp_xy_m": aligned_xy.tolist(),
-                "mated_tcp_z_m": float(mated_z), "plug_tip_m": self._tip_true().tolist()}
+                "mated_tcp_z_m": float(mated_z), "plug_tip_m": self._tip_true().tolist(),
+                "plug_in_gripper_m": in_hand_pos.tolist(), "plug_in_gripper_quat_wxyz": in_hand_quat.tolist()}
 
     # ----------------------------------------------------------------- stepping
     def step(self, action):

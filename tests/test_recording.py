@@ -61,6 +61,11 @@ def test_episode_round_trips_through_mcap(recorded):
     np.testing.assert_allclose(episode.series["target_pose"].values, [o["target_pos"] for o in observations])
     np.testing.assert_allclose(episode.series["action"].values, [s.action for s in capture.steps])
     assert episode.labels["phase"].values == [s.phase for s in capture.steps]
+    # The simulator's ground truth of the plug in hand, one pose per observation, in the gripper frame.
+    _, info0 = capture.reset
+    truth = [info0["privileged"]] + [s.next_info["privileged"] for s in capture.steps]
+    np.testing.assert_allclose(episode.series["plug_in_hand"].values, [t["plug_in_gripper_m"] for t in truth])
+    assert np.ptp(episode.series["plug_in_hand"].values[:, 0]) > 1e-6  # the gels let it move
     # Controller-rate streams: every sample, stamped with its sensor time.
     wrench = np.concatenate([[obs0["wrench"]]] + [s.next_info["wrench_samples"] for s in capture.steps])
     np.testing.assert_allclose(episode.series["wrench"].values, wrench)

@@ -139,6 +139,9 @@ def test_shards_follow_the_schema(dataset):
         assert pa.types.is_fixed_size_list(kind) and kind.list_size == size and kind.value_type == pa.float32()
     assert pa.types.is_dictionary(schema.field("phase").type) and pa.types.is_dictionary(schema.field("connector").type)
     table = shard.read()
+    plug_in_hand = np.stack(table.column("privileged.plug_in_hand").to_pylist())
+    assert plug_in_hand.shape == (table.num_rows, 3) and np.isfinite(plug_in_hand).all()
+    assert "privileged.plug_in_hand" not in manifest["stats"]  # a training target, not normalized input
     assert table.column("observation.images.wrist")[0].as_py()[:2] == b"\xff\xd8"  # JPEG
     assert table.column("observation.images.tactile_left")[0].as_py()[:4] == b"\x89PNG"
     episode = manifest["episodes"][0]
