@@ -67,6 +67,10 @@ class PolicyConfig:
     # since the first frame): the policy must act from vision and force alone then, so tactile can only
     # refine what they give rather than stand in for them (measured in results/README.md).
     tactile_dropout: float = 0.0
+    # Weight of an auxiliary training loss (0 = off): a linear head on the tactile features predicts how far
+    # the plug tip has moved in hand since the first frame (mm, the simulator's privileged.plug_in_hand), so
+    # the encoder learns to read the in-hand pose. Training only; the head is not used to act.
+    tactile_pose_loss_weight: float = 0.0
 
     # Optional proprioceptive state -> MLP.
     state_dim: int = 0
@@ -152,6 +156,9 @@ class PolicyConfig:
         need(self.wrench_window >= 0, "wrench_window must be >= 0")
         need(min(self.wrench_augment_std, self.tactile_augment_std) >= 0, "augmentation noise must be >= 0")
         need(0.0 <= self.tactile_dropout < 1.0, "tactile_dropout must be in [0, 1)")
+        need(self.tactile_pose_loss_weight >= 0, "tactile_pose_loss_weight must be >= 0")
+        need(self.tactile_pose_loss_weight == 0 or "tactile" in self.modalities,
+             "tactile_pose_loss_weight > 0 needs the tactile modality")
         need(len(self.force_mlp_dims) >= 1 and min(self.force_mlp_dims) >= 1, "force_mlp_dims must be positive")
         need(len(self.state_mlp_dims) >= 1 and min(self.state_mlp_dims) >= 1, "state_mlp_dims must be positive")
         need("state" not in self.modalities or self.state_dim >= 1, "modality 'state' needs state_dim >= 1")

@@ -24,6 +24,8 @@ from torchvision.models.vision_transformer import VisionTransformer
 from cdp_train.configuration import WRENCH_DIM, PolicyConfig
 
 Batch = Mapping[str, Tensor]
+PLUG_IN_HAND = "privileged.plug_in_hand"  # cdp_data.shards.PLUG_IN_HAND: the plug tip in the gripper (m), sim truth
+PLUG_POSE_DIM = 3
 Stats = Mapping[str, Mapping[str, Any]]
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
@@ -234,14 +236,21 @@ class ObservationEncoder(nn.Module):
             self.out_dim += config.state_mlp_dims[-1]
 
     def forward(self, batch: Batch, augment: bool = False) -> Tensor:
+        feats, _ = self.modality_features(batch, augment)
+        return torch.cat(list(feats.values()), dim=-1)
+
+    def modality_features(self, batch: Batch, augment: bool = False) -> tuple[dict[str, Tensor], Tensor | None]:
+        """Each enabled modality's features (B, D_m), in the order `forward` joins them, and which samples kept
+        their tactile input under tactile dropout (B,), or None where nothing was dropped."""
         cfg, k = self.config, self.k
-        feats: list[Tensor] = []
+        feats: dict[str, Tensor] = {}
+        tactile_kept = None
         feature_shapes = cfg.input_features()
         if self.wrist is not None:
             key = "observation.images.wrist"
             images = _require(batch, key, feature_shapes[key])[:, -k:]
             b = images.shape[0]
-            feats.append(self.wrist(images.flatten(0, 1), augment).reshape(b, -1))
+            feats["vision"] = self.wrist(images.flatten(0, 1), augment).reshape(b, -1)
         if self.tactile is not None:
             diffs = []
             for finger in cfg.tactile_fingers:
@@ -251,21 +260,21 @@ class ObservationEncoder(nn.Module):
                 diffs.append(_jitter((frames - ref.unsqueeze(1)).flatten(0, 1), cfg.tactile_augment_std, augment))
             b = diffs[0].shape[0] // k
             if augment and cfg.tactile_dropout > 0:
-                kept = (torch.rand(b, device=diffs[0].device) >= cfg.tactile_dropout).to(diffs[0].dtype)
-                kept = kept.repeat_interleave(k).view(-1, 1, 1, 1)  # a sample's frames are dropped together
+                tactile_kept = torch.rand(b, device=diffs[0].device) >= cfg.tactile_dropout
+                kept = tactile_kept.to(diffs[0].dtype).repeat_interleave(k).view(-1, 1, 1, 1)  # frames go together
                 diffs = [d * kept for d in diffs]
-            feats.append(self.tactile(diffs).reshape(b, -1))
+            feats["tactile"] = self.tactile(diffs).reshape(b, -1)
         if self.force is not None:
             key = "observation.wrench"
             wrench = [_require(batch, key, feature_shapes[key])]
             if cfg.wrench_window:
                 key = "observation.wrench_window"
                 wrench.append(_require(batch, key, feature_shapes[key]))
-            feats.append(self.force(_jitter(torch.cat(wrench, dim=1).flatten(1), cfg.wrench_augment_std, augment)))
+            feats["force"] = self.force(_jitter(torch.cat(wrench, dim=1).flatten(1), cfg.wrench_augment_std, augment))
         if self.state is not None:
             key = "observation.state"
-            feats.append(self.state(_require(batch, key, feature_shapes[key]).flatten(1)))
-        return torch.cat(feats, dim=-1)
+            feats["state"] = self.state(_require(batch, key, feature_shapes[key]).flatten(1))
+        return feats, tactile_kept
 
 
 # ---- denoiser: conditional 1-D U-Net (after Chi et al.'s ConditionalUnet1D) -------------------------------
@@ -432,6 +441,8 @@ class DiffusionPolicy(nn.Module):
         self.obs_encoder = ObservationEncoder(config)
         self.unet = ConditionalUnet1D(config.action_dim, self.obs_encoder.out_dim, config.unet_down_dims,
                                       config.unet_kernel_size, config.unet_n_groups, config.diffusion_step_embed_dim)
+        if config.tactile_pose_loss_weight > 0:
+            self.tactile_pose_head = nn.Linear(self.obs_encoder.k * self.obs_encoder.tactile.out_dim, PLUG_POSE_DIM)
         self.noise_scheduler = make_noise_scheduler(config)
         self.sampler = make_sampler(config)
         self._inference = _InferenceSetup()
@@ -452,15 +463,33 @@ class DiffusionPolicy(nn.Module):
 
     def compute_loss(self, batch: Batch) -> Tensor:
         """Denoising MSE at a random diffusion step (on the noise or the clean actions, as configured);
-        random crops when in train mode."""
+        in train mode with random crops, plus the weighted tactile pose loss where configured."""
         cfg = self.config
         actions = _require(batch, "action", (cfg.horizon, cfg.action_dim))
         target = self.normalizer.normalize("action", actions)
-        cond = self.encode_observations(batch, augment=self.training)
+        feats, tactile_kept = self.obs_encoder.modality_features(self._normalized_inputs(batch), augment=self.training)
+        cond = torch.cat(list(feats.values()), dim=-1)
         noise = torch.randn_like(target)
         t = torch.randint(0, cfg.num_train_timesteps, (target.shape[0],), device=target.device)
         noisy = self.noise_scheduler.add_noise(target, noise, t)
-        return F.mse_loss(self.unet(noisy, t, cond), noise if cfg.prediction_type == "epsilon" else target)
+        loss = F.mse_loss(self.unet(noisy, t, cond), noise if cfg.prediction_type == "epsilon" else target)
+        if cfg.tactile_pose_loss_weight > 0 and self.training:
+            loss = loss + cfg.tactile_pose_loss_weight * self.tactile_pose_loss(batch, feats["tactile"], tactile_kept)
+        return loss
+
+    def tactile_pose_loss(self, batch: Batch, tactile_feats: Tensor, tactile_kept: Tensor | None) -> Tensor:
+        """MSE (mm²) of the head's estimate of the plug tip's in-hand motion since the first frame, over the
+        samples that kept their tactile input and have the simulator's ground truth."""
+        pose = _require(batch, PLUG_IN_HAND, (self.config.n_obs_steps, PLUG_POSE_DIM))[:, -1]
+        reference = _require(batch, f"{PLUG_IN_HAND}_reference", (PLUG_POSE_DIM,))
+        moved_mm = (pose - reference) * 1e3
+        valid = torch.isfinite(moved_mm).all(dim=1)
+        if tactile_kept is not None:
+            valid &= tactile_kept
+        estimate = self.tactile_pose_head(tactile_feats)
+        if not valid.any():  # still a graph through the head, so that DDP sees its gradients
+            return estimate.sum() * 0.0
+        return F.mse_loss(estimate[valid], moved_mm[valid])
 
     def denoise(self, global_cond: Tensor, noise: Tensor, unet: Callable[..., Tensor] | None = None) -> Tensor:
         """DDIM from `noise` (B, H, A) to normalised actions, the condition encoded once for all steps."""

@@ -24,7 +24,7 @@ import torch.distributed as dist
 from safetensors.torch import load_file, save_file
 
 from cdp_data.dataset import WindowDataset
-from cdp_data.shards import TACTILE, WRIST, load_manifest
+from cdp_data.shards import PLUG_IN_HAND, TACTILE, WRIST, load_manifest
 from cdp_train.checkpoint import load_backbone_weights, load_policy, read_checkpoint_config, save_checkpoint
 from cdp_train.configuration import PolicyConfig
 from cdp_train.modeling import DiffusionPolicy, make_ema, make_lr_schedule, make_optimizer
@@ -205,6 +205,9 @@ def train(cfg: TrainConfig, progress=None) -> dict:
     train_set, val_set = datasets
     if train_set is None:
         raise TrainingError(f"{cfg.dataset}: no successful episode to train on")
+    if policy_config.tactile_pose_loss_weight > 0 and not train_set.has_plug_in_hand:
+        raise TrainingError(f"{cfg.dataset}: tactile_pose_loss_weight needs the simulator's {PLUG_IN_HAND} "
+                            f"ground truth, which these episodes do not record")
     features = _feature_shapes(train_set)
 
     torch.manual_seed(cfg.seed)

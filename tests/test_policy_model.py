@@ -207,6 +207,46 @@ def test_tactile_dropout_blanks_whole_samples_in_training_only(data):
         tiny({"tactile"}, tactile_dropout=1.0)
 
 
+def test_tactile_pose_loss_teaches_the_tactile_features_the_plug_motion_in_hand(data):
+    torch.manual_seed(0)
+    cfg = tiny({"tactile"}, tactile_pose_loss_weight=1.0)
+    policy = DiffusionPolicy(cfg, stats_of(data))
+    batch = only(data, cfg)
+    n, (h, w) = batch["action"].shape[0], cfg.tactile_image_shape
+    # The pads' change mixes horizontal and vertical stripes; the mix says how far the plug moved across the pad.
+    mix = torch.rand(n)
+    rows, cols = torch.arange(h).view(h, 1).expand(h, w), torch.arange(w).view(1, w).expand(h, w)
+    stripes = mix.view(n, 1, 1, 1) * (rows % 4 < 2) + (1 - mix.view(n, 1, 1, 1)) * (cols % 4 < 2)
+    for finger in cfg.tactile_fingers:
+        key = f"observation.images.tactile_{finger}"
+        changed = batch[f"{key}_reference"] + 0.3 * stripes.float()
+        batch[key] = changed.unsqueeze(1).repeat(1, cfg.n_obs_steps, 1, 1, 1)
+    reference = 0.01 * torch.randn(n, 3)  # where the grasp put the tip, m
+    moved = torch.zeros(n, 3)
+    moved[:, 0] = 1e-3 * (2 * mix - 1)  # up to +-1 mm across the pad
+    batch["privileged.plug_in_hand_reference"] = reference
+    batch["privileged.plug_in_hand"] = (reference + moved).unsqueeze(1).repeat(1, cfg.n_obs_steps, 1)
+
+    def pose_error() -> float:
+        with torch.no_grad():
+            feats, _ = policy.obs_encoder.modality_features(batch)
+            return policy.tactile_pose_loss(batch, feats["tactile"], None).item()
+
+    before = pose_error()
+    train(policy, batch, steps=150)
+    assert pose_error() < 0.2 * before, (before, pose_error())
+    # It is a training loss only: evaluation needs no ground truth, and samples without it (NaN) or with their
+    # tactile input dropped do not count.
+    policy.eval()
+    assert torch.isfinite(policy.compute_loss(only(batch, cfg)))
+    feats, _ = policy.obs_encoder.modality_features(batch)
+    blind = {**batch, "privileged.plug_in_hand": torch.full_like(batch["privileged.plug_in_hand"], float("nan"))}
+    assert policy.tactile_pose_loss(blind, feats["tactile"], None).item() == 0.0
+    assert policy.tactile_pose_loss(batch, feats["tactile"], torch.zeros(n, dtype=torch.bool)).item() == 0.0
+    with pytest.raises(PolicyConfigError, match="tactile_pose_loss_weight"):
+        tiny({"vision", "force"}, tactile_pose_loss_weight=1.0)
+
+
 def test_wrist_crop_is_random_per_image_in_training_and_central_in_eval():
     images = torch.arange(2 * 3 * 10 * 10, dtype=torch.float32).view(2, 3, 10, 10).repeat(16, 1, 1, 1)
     assert torch.equal(crop_images(images, (6, 6), random=False), images[:, :, 2:8, 2:8])

@@ -1,5 +1,6 @@
 import json
 import os
+import shutil
 import subprocess
 import sys
 
@@ -104,6 +105,19 @@ def test_policy_overrides_reach_the_wrist_crop(dataset, tmp_path):
     train(_config(dataset, tmp_path / "run", epochs=1, max_batches_per_epoch=1, modalities=("vision",),
                   policy_overrides=(*TINY, ("wrist_crop_shape", (80, 80)))))
     assert json.loads((tmp_path / "run" / "policy_config.json").read_text())["wrist_crop_shape"] == [80, 80]
+
+
+def test_tactile_pose_loss_trains_on_sim_ground_truth_and_names_a_dataset_without_it(dataset, tmp_path):
+    aux = (*TINY, ("tactile_pose_loss_weight", 1.0))
+    summary = train(_config(dataset, tmp_path / "run", epochs=1, policy_overrides=aux))
+    assert np.isfinite(summary["final_train_loss"])
+    older = tmp_path / "older"  # a dataset made before the simulator's ground truth was recorded
+    shutil.copytree(dataset, older)
+    manifest = json.loads((older / "manifest.json").read_text())
+    del manifest["features"]["privileged.plug_in_hand"]
+    (older / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(TrainingError, match="tactile_pose_loss_weight needs"):
+        train(_config(older, tmp_path / "run2", epochs=1, policy_overrides=aux))
 
 
 def test_fine_tuning_starts_from_a_checkpoint(dataset, tmp_path):
