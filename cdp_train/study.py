@@ -24,10 +24,11 @@ import sys
 import time
 from collections.abc import Callable
 from contextlib import contextmanager
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 from cdp_sim.config import SimConfig
+from cdp_sim.tomlconfig import dataclass_from_dict
 
 IN_DOMAIN = ("te_mini_umnl_6", "te_umnl_15", "te_mini_umnl_4")
 OUT_OF_DOMAIN = ("te_micro_mnl_6_black", "molex_6", "usb_a")
@@ -70,9 +71,15 @@ class StudyConfig:
     finetune_frozen: tuple[str, ...] = ()
     # Lateral noise on the demonstrator's executed increments (DART); the recorded actions stay clean.
     demo_perturbation_std_m: float = 0.0
+    # The demonstrator centres the plug's actual, tilted tip over the socket instead of the upright one.
+    demo_align_actual_tip: bool = False
+    # SimConfig tables over the defaults, as in a cdp-collect --config file: {"physics": {...}}.
+    sim_settings: dict = field(default_factory=dict)
     # Which weights of a training run are evaluated: "last" epoch, or "best" validation loss (early stopping).
     checkpoint: str = "last"
     policy_overrides: tuple[tuple[str, object], ...] = ()  # PolicyConfig fields over the preset's
+    # PolicyConfig fields over those, for the policies that read tactile only (e.g. the tactile pose loss).
+    tactile_policy_overrides: tuple[tuple[str, object], ...] = ()
 
     def __post_init__(self) -> None:
         if self.checkpoint not in ("last", "best"):
@@ -88,9 +95,12 @@ class StudyConfig:
     @property
     def demonstrator(self) -> str:
         """The controller spec the demos are collected with."""
+        options = []
         if self.demo_perturbation_std_m > 0:
-            return f"scripted:perturbation_std_m={self.demo_perturbation_std_m}"
-        return "scripted"
+            options.append(f"perturbation_std_m={self.demo_perturbation_std_m}")
+        if self.demo_align_actual_tip:
+            options.append("align_actual_tip=true")
+        return "scripted:" + ",".join(options) if options else "scripted"
 
 
 # Measured on the vision-only policy, 20 epochs, 20 closed-loop TE 6-pos episodes (seeds 100000-):
@@ -110,6 +120,9 @@ STUDY_POLICY = (("lr", 3e-4), ("prediction_type", "sample"), ("n_action_steps", 
 # Same setting: DART demos (0.3 mm lateral noise before insertion) 0.90 -> 0.95 at 1 step, 0.63 -> 0.75 at 2;
 # the demonstrator still succeeds on 90/90 and its peak Fz is unchanged (5.5 N).
 DEMO_PERTURBATION_STD_M = 0.0003
+# With the pose loss the tactile encoder no longer memorises the demos (validation loss 0.024-0.029, against
+# 0.035 without it), so dropout is not needed, and without dropout the policy acts on what the gels show.
+SOFT_GEL_TACTILE_POLICY = (("tactile_dropout", 0.0), ("tactile_pose_loss_weight", 1.0))
 
 PRESETS = {
     # Our demos are ~20 policy steps long (the paper's real ones ~25 s), so the paper's 10 epochs would be
@@ -126,6 +139,15 @@ PRESETS = {
     "full": StudyConfig(out="runs/study_v6", epochs=60, finetune_epochs=15, finetune_lr=5e-5,
                         finetune_replay_demos=10, finetune_frozen=("obs_encoder.wrist",),
                         demo_perturbation_std_m=DEMO_PERTURBATION_STD_M, policy_overrides=STUDY_POLICY),
+    # Study v7's candidate (not run yet): the gel twist at its estimate, 0.1 N·m/rad, a demonstrator that
+    # centres the plug's actual, tilted tip, and the tactile policies trained with the pose loss and without
+    # dropout. Measured on TE 4-pos (100 DART demos, 40 epochs, 160 episodes, two training seeds; results/README.md,
+    # items 4-5): V+F 0.550; ContactDP 0.722, and 0.247 with its tactile change zeroed.
+    "soft_gel": StudyConfig(out="runs/study_soft_gel", results="results/soft_gel", epochs=60, finetune_epochs=15,
+                            finetune_lr=5e-5, finetune_replay_demos=10, finetune_frozen=("obs_encoder.wrist",),
+                            demo_perturbation_std_m=DEMO_PERTURBATION_STD_M, demo_align_actual_tip=True,
+                            sim_settings={"physics": {"grasp_tilt_stiffness_nm_per_rad": 0.1}},
+                            policy_overrides=STUDY_POLICY, tactile_policy_overrides=SOFT_GEL_TACTILE_POLICY),
     # The same stages, tiny: the README's main job and a test run it.
     "quick": StudyConfig(out="runs/study_quick", results="runs/study_quick/results", demos_per_connector=3,
                          eval_episodes=2, finetune_demos=2, epochs=1, finetune_epochs=1, finetune_lr=5e-5,
@@ -138,6 +160,7 @@ PRESETS = {
 class Study:
     def __init__(self, cfg: StudyConfig, log: Callable[[str], None] = print):
         self.cfg = cfg
+        self.sim = dataclass_from_dict(SimConfig, cfg.sim_settings, "the study's sim_settings")
         self.root = Path(cfg.out)
         self.log = log
         self.root.mkdir(parents=True, exist_ok=True)
@@ -189,11 +212,10 @@ class Study:
 
         out.mkdir(parents=True, exist_ok=True)
         index = RunIndex(out)
-        sim = SimConfig()
-        todo, _ = pending_jobs(plan_jobs(list(connectors), episodes, seed, controller), out, index, sim)
+        todo, _ = pending_jobs(plan_jobs(list(connectors), episodes, seed, controller), out, index, self.sim)
         start = time.perf_counter()
         with _one_thread_per_worker(self.cfg.workers):
-            for n, _row in enumerate(run_jobs(todo, out, sim, self.cfg.workers, index.add), 1):
+            for n, _row in enumerate(run_jobs(todo, out, self.sim, self.cfg.workers, index.add), 1):
                 if n % 10 == 0 or n == len(todo):
                     eta = (time.perf_counter() - start) / n * (len(todo) - n)
                     self.log(f"  {out.name}: {n}/{len(todo)} episodes, ETA {eta:.0f} s")
@@ -227,10 +249,11 @@ class Study:
                 eta = (time.perf_counter() - start) / done * (total - done)
                 self.log(f"  {name}: {message}, batch {done}/{total}, ETA {eta:.0f} s")
 
+        overrides = self.cfg.policy_overrides + (self.cfg.tactile_policy_overrides if "tactile" in modalities else ())
         cfg = TrainConfig(dataset=str(dataset), out=str(out), modalities=tuple(modalities), preset=self.cfg.preset,
                           epochs=epochs, batch_size=self.cfg.batch_size, seed=self.cfg.seed, init=init,
                           connectors=connectors, max_batches_per_epoch=self.cfg.max_batches_per_epoch,
-                          policy_overrides=() if init else self.cfg.policy_overrides,
+                          policy_overrides=() if init else overrides,
                           lr=self.cfg.finetune_lr if init else None, frozen=self.cfg.finetune_frozen if init else ())
         summary = train(cfg, progress)
         return {"final_train_loss": summary["final_train_loss"], "final_val_loss": summary["final_val_loss"],

@@ -19,7 +19,9 @@ def test_quick_study_runs_every_stage_resumes_and_feeds_the_notebook(tmp_path, m
     cfg = dataclasses.replace(PRESETS["quick"], out=str(tmp_path / "study"), results=str(tmp_path / "results"),
                               demos_per_connector=2, eval_episodes=1, finetune_demos=1, max_batches_per_epoch=1,
                               batch_size=4, workers=1, policy_overrides=(*TINY, ("n_action_steps", 1)),
-                              checkpoint="best", finetune_replay_demos=1, finetune_frozen=())
+                              checkpoint="best", finetune_replay_demos=1, finetune_frozen=(),
+                              sim_settings={"physics": {"grasp_tilt_stiffness_nm_per_rad": 0.3}},
+                              demo_align_actual_tip=True, tactile_policy_overrides=(("tactile_pose_loss_weight", 1.0),))
     lines = []
     state = Study(cfg, log=lines.append).run()
     assert all(state["stages"][s]["done"] for s in STAGES)
@@ -30,8 +32,15 @@ def test_quick_study_runs_every_stage_resumes_and_feeds_the_notebook(tmp_path, m
     assert all(c.endswith("/best_checkpoint") for c in controllers), controllers
     assert any("no validation split" in line and "finetune" in line for line in lines)
     demo = read_episode(next((tmp_path / "study" / "demos").glob("*.mcap")))
-    assert demo.metadata["controller"] == "scripted:perturbation_std_m=0.0003"  # DART demos
+    assert demo.metadata["controller"] == "scripted:perturbation_std_m=0.0003,align_actual_tip=true"  # DART demos
     assert demo.metadata["controller_config"]["perturbation_std_m"] == 0.0003
+    # The study's simulator settings reach every episode, and the pose loss only the policy that reads tactile.
+    rollout = read_episode(next((tmp_path / "study" / "eval" / "vision" / "").glob("*.mcap")))
+    for episode in (demo, rollout):
+        assert episode.metadata["sim_config"]["physics"]["grasp_tilt_stiffness_nm_per_rad"] == 0.3
+    pose_loss = {name: json.loads((tmp_path / "study" / "policies" / name / "policy_config.json").read_text())
+                 ["tactile_pose_loss_weight"] for name in ("vision", "vision+force+tactile")}
+    assert pose_loss == {"vision": 0.0, "vision+force+tactile": 1.0}
     # The fine-tune trains on the new connector's demo plus one replayed demo per in-domain connector.
     manifest = json.loads((tmp_path / "study" / "finetune" / "dataset" / "manifest.json").read_text())
     assert sorted(e["connector"] for e in manifest["episodes"]) == sorted(["molex_6", *IN_DOMAIN])
