@@ -69,7 +69,8 @@ class PolicyConfig:
     tactile_dropout: float = 0.0
     # Weight of an auxiliary training loss (0 = off): a linear head on the tactile features predicts how far
     # the plug tip has moved in hand since the first frame (mm, the simulator's privileged.plug_in_hand), so
-    # the encoder learns to read the in-hand pose. Training only; the head is not used to act.
+    # the encoder learns to read the in-hand pose. Training only: the head is not used to act, the train loss
+    # includes it and the validation loss does not.
     tactile_pose_loss_weight: float = 0.0
 
     # Optional proprioceptive state -> MLP.
