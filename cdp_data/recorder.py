@@ -45,7 +45,8 @@ class EpisodeRecorder:
     def on_reset(self, obs: dict, info: dict) -> None:
         self._reset_info = info
         t = stamp_ns(info["time_s"])
-        self._write_observation(obs, info, t)
+        self._write_observation(obs, t)
+        self._write_ground_truth(info, t)
         self.writer.write("wrench", ros2.wrench_stamped(t, "ft_sensor", obs["wrench"]), t)
         self.writer.write("tcp_pose", ros2.pose_stamped(t, "world", obs["tcp_pos"]), t)
 
@@ -60,9 +61,11 @@ class EpisodeRecorder:
             ts = stamp_ns(float(time_s))
             w.write("wrench", ros2.wrench_stamped(ts, "ft_sensor", wrench), ts)
             w.write("tcp_pose", ros2.pose_stamped(ts, "world", tcp), ts)
-        self._write_observation(step.next_obs, info, stamp_ns(info["time_s"]))
+        observed = stamp_ns(info["time_s"])
+        self._write_observation(step.next_obs, observed)
+        self._write_ground_truth(info, observed)
 
-    def _write_observation(self, obs: dict, info: dict, t: int) -> None:
+    def _write_observation(self, obs: dict, t: int) -> None:
         w = self.writer
         wrist = encode_rgb(obs["wrist_rgb"], "jpeg")
         w.write("wrist_image", ros2.compressed_image(t, "wrist_camera", "jpeg", wrist), t)
@@ -71,10 +74,13 @@ class EpisodeRecorder:
                 t, f"tactile_{side}", "png", encode_rgb(obs[f"tactile_{side}"], "png")), t)
             w.write(f"tactile_{side}_depth", ros2.float_image(t, f"tactile_{side}", obs[f"tactile_{side}_depth"]), t)
         w.write("target_pose", ros2.pose_stamped(t, "world", obs["target_pos"]), t)
+
+    def _write_ground_truth(self, info: dict, t: int) -> None:
+        """The simulator's privileged truth that training may use as a target (never a policy input)."""
         truth = info.get("privileged", {})
         if "plug_in_gripper_m" in truth:
-            w.write("plug_in_hand", ros2.pose_stamped(t, "gripper", truth["plug_in_gripper_m"],
-                                                      truth["plug_in_gripper_quat_wxyz"]), t)
+            self.writer.write("plug_in_hand", ros2.pose_stamped(t, "gripper", truth["plug_in_gripper_m"],
+                                                                truth["plug_in_gripper_quat_wxyz"]), t)
 
     def finish(self, result: EpisodeResult, sim_config) -> Path:
         info = self._reset_info

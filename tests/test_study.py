@@ -35,7 +35,7 @@ def test_quick_study_runs_every_stage_resumes_and_feeds_the_notebook(tmp_path, m
     assert demo.metadata["controller"] == "scripted:perturbation_std_m=0.0003,align_actual_tip=true"  # DART demos
     assert demo.metadata["controller_config"]["perturbation_std_m"] == 0.0003
     # The study's simulator settings reach every episode, and the pose loss only the policy that reads tactile.
-    rollout = read_episode(next((tmp_path / "study" / "eval" / "vision" / "").glob("*.mcap")))
+    rollout = read_episode(next((tmp_path / "study" / "eval" / "vision").glob("*.mcap")))
     for episode in (demo, rollout):
         assert episode.metadata["sim_config"]["physics"]["grasp_tilt_stiffness_nm_per_rad"] == 0.3
     pose_loss = {name: json.loads((tmp_path / "study" / "policies" / name / "policy_config.json").read_text())
