@@ -58,10 +58,11 @@ class TrainConfig:
 
 
 def split_episodes(manifest: dict, val_fraction: float, seed: int) -> tuple[list[int], list[int]]:
-    """Held-out validation episodes, drawn per seed from the successful ones."""
+    """Held-out validation episodes, drawn per seed from the successful ones: none from fewer than five,
+    at least one from five on."""
     eligible = [e["episode_index"] for e in manifest["episodes"] if e["outcome"] == "success"]
     order = np.random.default_rng(seed).permutation(eligible).tolist()
-    n_val = int(round(val_fraction * len(order))) if len(order) >= 5 else 0
+    n_val = max(1, round(val_fraction * len(order))) if val_fraction > 0 and len(order) >= 5 else 0
     return sorted(order[n_val:]), sorted(order[:n_val])
 
 

@@ -19,7 +19,7 @@ from cdp_sim.rollout import run_episode
 from cdp_train.checkpoint import load_policy
 from cdp_train.cli import main as train_main
 from cdp_train.runner import PolicyController
-from cdp_train.train import TrainConfig, TrainingError, train
+from cdp_train.train import TrainConfig, TrainingError, split_episodes, train
 
 TINY = (("vit_hidden_dim", 32), ("vit_num_layers", 1), ("vit_num_heads", 2), ("vit_mlp_dim", 32),
         ("unet_down_dims", (16, 32)), ("diffusion_step_embed_dim", 16), ("tactile_width", 16),
@@ -41,6 +41,16 @@ def _config(dataset, out, **kw) -> TrainConfig:
     base = dict(dataset=str(dataset), out=str(out), epochs=2, batch_size=8, max_batches_per_epoch=3,
                 policy_overrides=TINY, val_fraction=0.2)
     return TrainConfig(**(base | kw))
+
+
+@pytest.mark.parametrize(("successes", "held_out"), [(4, 0), (5, 1), (14, 1), (15, 2), (293, 29)])
+def test_validation_split_holds_out_a_tenth_and_at_least_one_episode_from_five(successes, held_out):
+    episodes = [{"episode_index": i, "outcome": "success"} for i in range(successes)]
+    manifest = {"episodes": episodes + [{"episode_index": successes, "outcome": "timeout"}]}
+    train_eps, val_eps = split_episodes(manifest, 0.1, seed=0)
+    assert len(val_eps) == held_out and not set(train_eps) & set(val_eps)
+    assert sorted(train_eps + val_eps) == list(range(successes))
+    assert split_episodes(manifest, 0.0, seed=0)[1] == []
 
 
 def test_training_writes_a_run_directory(dataset, tmp_path):
