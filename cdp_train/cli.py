@@ -61,10 +61,13 @@ class _Progress:
               help="Peak learning rate of this run (e.g. lower for fine-tuning with --init).")
 @click.option("--freeze", "frozen", multiple=True, metavar="PREFIX",
               help="Keep the parameters under this name prefix fixed (repeatable), e.g. --freeze obs_encoder.wrist.")
+@click.option("--train-on-failures", is_flag=True,
+              help="Train on failed episodes too (DAgger rollouts, recorded with --controller dagger:RUN_DIR, "
+                   "carry the expert's label on every step, whatever the outcome).")
 def main(dataset: Path, modalities: str, preset: str, epochs: int, batch_size: int, seed: int, out: Path,
          resume: bool, init: Path | None, vision_weights: Path | None, tactile_weights: Path | None,
          connectors: str | None, workers: int, max_batches: int | None, settings: tuple[str, ...],
-         lr: float | None, frozen: tuple[str, ...]) -> None:
+         lr: float | None, frozen: tuple[str, ...], train_on_failures: bool) -> None:
     """Train a diffusion policy; launch with torchrun for several ranks (DDP, gloo on CPU, NCCL on GPU)."""
     if (out / "train_state" / "progress.json").exists() and not resume:
         _fail(f"{out} already holds a run; pass --resume to continue it or choose another --out")
@@ -75,7 +78,8 @@ def main(dataset: Path, modalities: str, preset: str, epochs: int, batch_size: i
         init=str(init_dir) if init_dir else None, vision_weights=str(vision_weights) if vision_weights else None,
         tactile_weights=str(tactile_weights) if tactile_weights else None,
         connectors=tuple(connectors.split(",")) if connectors else None, max_batches_per_epoch=max_batches,
-        policy_overrides=tuple(_policy_setting(s) for s in settings), lr=lr, frozen=frozen)
+        policy_overrides=tuple(_policy_setting(s) for s in settings), lr=lr, frozen=frozen,
+        train_on_failures=train_on_failures)
     try:
         summary = train(cfg, progress=_Progress())
     except (TrainingError, CheckpointError, PolicyConfigError) as err:

@@ -19,7 +19,7 @@ import numpy as np
 import torch
 
 from cdp_data.recorder import JPEG_QUALITY
-from cdp_sim.demonstrator import DemonstratorStep
+from cdp_sim.demonstrator import DemonstratorStep, ScriptedDemonstrator, make_scripted_controller
 from cdp_train.checkpoint import CheckpointError, load_policy
 from cdp_train.modeling import DiffusionPolicy
 
@@ -127,3 +127,48 @@ def make_policy_controller(env, argument: str | None) -> PolicyController:
 
 
 _LOADED: dict[str, DiffusionPolicy] = {}
+
+
+class ExpertLabelledController:
+    """DAgger (Ross et al., 2011): the policy drives and the scripted expert labels every state it visits.
+
+    The episode records the expert's action and phase, as a demo does, while the robot executes the
+    policy's. Training on such rollouts (``TrainConfig.train_on_failures``: their failures are labelled
+    too) teaches the corrections from the states the policy itself drifts into, such as a plug jammed
+    half-way in, which the expert's own demos never reach.
+    """
+
+    name = "dagger"
+
+    def __init__(self, policy: PolicyController, expert: ScriptedDemonstrator):
+        if expert.cfg.perturbation_std_m > 0:
+            raise ValueError("the policy drives a DAgger rollout, so the expert's perturbation_std_m has no effect")
+        self.policy = policy
+        self.expert = expert
+
+    def describe(self) -> dict:
+        expert = self.expert.describe()
+        return {**expert, "controller": self.name, "config": {"expert": expert["config"],
+                                                               "policy": self.policy.describe()}}
+
+    def reset(self, obs: dict, info: dict) -> None:
+        self.policy.reset(obs, info)
+        self.expert.reset(obs, info)
+
+    def act(self, obs: dict, info: dict) -> DemonstratorStep:
+        label = self.expert.act(obs, info)
+        return DemonstratorStep(label.action, label.phase, executed=self.policy.act(obs, info).action)
+
+
+def make_dagger_controller(env, argument: str | None) -> ExpertLabelledController:
+    """Controller factory registered as ``dagger``: ``--controller 'dagger:RUN_DIR?expert=FIELD=VALUE,…'``.
+    ``expert=`` takes the scripted controller's overrides (e.g. ``expert=align_actual_tip=true``); the
+    other options are the ``policy`` controller's."""
+    if not argument:
+        raise ValueError("give the checkpoint directory: dagger:CHECKPOINT_DIR[?expert=FIELD=VALUE,…]")
+    location, _, query = argument.partition("?")
+    options = [o for o in query.split("&") if o]
+    expert = [o.removeprefix("expert=") for o in options if o.startswith("expert=")]
+    policy = [o for o in options if not o.startswith("expert=")]
+    return ExpertLabelledController(make_policy_controller(env, "?".join([location, "&".join(policy)])),
+                                    make_scripted_controller(env, ",".join(expert)))

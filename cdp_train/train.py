@@ -55,15 +55,19 @@ class TrainConfig:
     policy_overrides: tuple[tuple[str, object], ...] = ()
     lr: float | None = None  # the optimizer's peak learning rate, if not the policy config's (e.g. to fine-tune)
     frozen: tuple[str, ...] = ()  # parameter-name prefixes kept at their initial values, e.g. "obs_encoder.wrist"
+    # Train on failed episodes too: right for DAgger rollouts, whose every action is the expert's label.
+    train_on_failures: bool = False
 
 
-def split_episodes(manifest: dict, val_fraction: float, seed: int) -> tuple[list[int], list[int]]:
-    """Held-out validation episodes, drawn per seed from the successful ones: none from fewer than five,
-    at least one from five on."""
-    eligible = [e["episode_index"] for e in manifest["episodes"] if e["outcome"] == "success"]
-    order = np.random.default_rng(seed).permutation(eligible).tolist()
+def split_episodes(manifest: dict, val_fraction: float, seed: int,
+                   train_on_failures: bool = False) -> tuple[list[int], list[int]]:
+    """Training and held-out validation episodes. Validation is drawn per seed from the successful ones:
+    none from fewer than five, at least one from five on. Failed episodes train only if asked."""
+    successes = [e["episode_index"] for e in manifest["episodes"] if e["outcome"] == "success"]
+    failures = [e["episode_index"] for e in manifest["episodes"] if e["outcome"] != "success"]
+    order = np.random.default_rng(seed).permutation(successes).tolist()
     n_val = max(1, round(val_fraction * len(order))) if val_fraction > 0 and len(order) >= 5 else 0
-    return sorted(order[n_val:]), sorted(order[:n_val])
+    return sorted(order[n_val:] + (failures if train_on_failures else [])), sorted(order[:n_val])
 
 
 def policy_stats(manifest: dict) -> dict:
@@ -192,7 +196,7 @@ def train(cfg: TrainConfig, progress=None) -> dict:
     manifest = load_manifest(Path(cfg.dataset))
     if manifest is None:
         raise TrainingError(f"{cfg.dataset}: no manifest.json (make the dataset with cdp-segment)")
-    train_eps, val_eps = split_episodes(manifest, cfg.val_fraction, cfg.seed)
+    train_eps, val_eps = split_episodes(manifest, cfg.val_fraction, cfg.seed, cfg.train_on_failures)
     if cfg.init:
         policy_config = read_checkpoint_config(cfg.init)
         if set(policy_config.modalities) != set(cfg.modalities):
@@ -201,11 +205,12 @@ def train(cfg: TrainConfig, progress=None) -> dict:
     else:
         policy_config = resolve_policy_config(cfg, manifest)
     datasets = [WindowDataset(cfg.dataset, policy_config.n_obs_steps, policy_config.horizon,
-                              connectors=cfg.connectors, image_features=image_features(policy_config),
-                              episodes=eps) if eps else None for eps in (train_eps, val_eps)]
+                              connectors=cfg.connectors, outcomes=None,
+                              image_features=image_features(policy_config), episodes=eps) if eps else None for eps in (train_eps, val_eps)]
     train_set, val_set = datasets
     if train_set is None:
-        raise TrainingError(f"{cfg.dataset}: no successful episode to train on")
+        raise TrainingError(f"{cfg.dataset}: no episode to train on"
+                            + ("" if cfg.train_on_failures else " (failed episodes train only with train_on_failures)"))
     if policy_config.tactile_pose_loss_weight > 0 and not train_set.has_plug_in_hand:
         raise TrainingError(f"{cfg.dataset}: tactile_pose_loss_weight needs the simulator's {PLUG_IN_HAND} "
                             f"ground truth, which these episodes do not record")

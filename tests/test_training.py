@@ -13,7 +13,7 @@ from safetensors.torch import load_file
 from cdp_data.collect import Job, record_episode
 from cdp_data.mcap_reader import read_episode
 from cdp_data.segment_cli import main as segment_main
-from cdp_sim.config import SimConfig
+from cdp_sim.config import SimConfig, TaskConfig
 from cdp_sim.env import InsertionEnv
 from cdp_sim.rollout import run_episode
 from cdp_train.checkpoint import load_policy
@@ -212,3 +212,41 @@ def test_policy_rollouts_are_recorded_like_demos(dataset, tmp_path):
     assert episode.metadata["controller"] == f"policy:{tmp_path / 'run'}"
     assert len(episode.metadata["controller_config_hash"]) == 16
     assert np.isfinite(episode.series["action"].values).all()
+
+
+def test_dagger_rollouts_record_the_experts_labels_while_the_policy_drives(dataset, tmp_path):
+    from cdp_data.collect_cli import main as collect_main
+    from cdp_sim.demonstrator import DemonstratorConfig
+    from cdp_train import runner
+
+    train(_config(dataset, tmp_path / "run", epochs=1))
+    rollouts = tmp_path / "rollouts"
+    spec = f"dagger:{tmp_path / 'run'}?expert=align_actual_tip=true"
+    result = CliRunner().invoke(collect_main, ["--controller", spec, "--episodes", "1", "--seed", "200000",
+                                               "--connector", "te_mini_umnl_6", "--out", str(rollouts)])
+    assert result.exit_code == 0, result.output
+    episode = read_episode(rollouts / "te_mini_umnl_6_s200000.mcap")
+    assert episode.metadata["controller_config"]["expert"]["align_actual_tip"] is True
+    labels = episode.series["action"].values
+    # The expert labels the approach with its own descent; the robot moved as the untrained policy said.
+    approach = labels[np.array(episode.labels["phase"].values) == "approach"]
+    dt = 1.0 / SimConfig().controller.policy_rate_hz
+    assert len(approach) and np.allclose(approach, [0, 0, -DemonstratorConfig().approach_speed_m_s * dt])
+    executed = np.diff(episode.series["target_pose"].values, axis=0)
+    assert executed.shape == labels.shape and not np.allclose(executed, labels, atol=1e-5)
+    with pytest.raises(ValueError, match="perturbation_std_m has no effect"):
+        runner.make_dagger_controller(InsertionEnv("te_mini_umnl_6", SimConfig()),
+                                      f"{tmp_path / 'run'}?expert=perturbation_std_m=0.001")
+
+
+def test_failed_episodes_train_only_when_asked(tmp_path):
+    cut_short = SimConfig(task=TaskConfig(t_max_s=1.2))  # the demonstrator times out while aligning
+    for seed in range(2):
+        record_episode(Job("te_mini_umnl_6", seed, "scripted"), tmp_path / "demos", cut_short)
+    CliRunner().invoke(segment_main, [str(tmp_path / "demos"), "--out", str(tmp_path / "ds")], catch_exceptions=False)
+    manifest = json.loads((tmp_path / "ds" / "manifest.json").read_text())
+    assert [e["outcome"] for e in manifest["episodes"]] == ["failure", "failure"]
+    with pytest.raises(TrainingError, match="failed episodes train only with train_on_failures"):
+        train(_config(tmp_path / "ds", tmp_path / "successes_only", epochs=1))
+    summary = train(_config(tmp_path / "ds", tmp_path / "all", epochs=1, train_on_failures=True))
+    assert (summary["train_episodes"], summary["val_episodes"]) == (2, 0)
