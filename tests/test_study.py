@@ -10,6 +10,7 @@ from safetensors.torch import load_file
 
 from cdp_data.mcap_reader import read_episode
 from cdp_train.study import IN_DOMAIN, PRESETS, STAGES, Study
+from cdp_train.study_results import _final_depth_mm
 from tests.test_training import TINY
 
 NOTEBOOK = Path(__file__).parents[1] / "notebooks" / "study_results.ipynb"
@@ -67,6 +68,13 @@ def test_quick_study_runs_every_stage_resumes_and_feeds_the_notebook(tmp_path, m
                  "report/report.html"):
         assert (results / name).is_file(), name
     assert "paper: ContactDP" in (results / "tables.md").read_text()
+    # Failures say where the plug stopped; a mated demo ends its mating depth deep.
+    failures = (results / "failures.csv").read_text().splitlines()
+    assert failures[0].endswith("stopped in the socket (> 1 mm),median depth [mm]") and len(failures) > 1
+    assert all(-15 < float(row.split(",")[-1]) < 15 for row in failures[1:])
+    mated = next(e for e in map(read_episode, sorted((tmp_path / "study" / "demos").glob("te_mini_umnl_4_*.mcap")))
+                 if e.metadata["outcome"] == "success")
+    assert abs(_final_depth_mm(mated) - 7.0) < 1.0  # TE 4-pos mates 7 mm deep (success: within 0.8 mm of it)
     again = []
     Study(cfg, log=again.append).run()
     skipped = [line for line in again if "done already" in line]
