@@ -205,8 +205,8 @@ def train(cfg: TrainConfig, progress=None) -> dict:
     else:
         policy_config = resolve_policy_config(cfg, manifest)
     datasets = [WindowDataset(cfg.dataset, policy_config.n_obs_steps, policy_config.horizon,
-                              connectors=cfg.connectors, outcomes=None,
-                              image_features=image_features(policy_config), episodes=eps) if eps else None for eps in (train_eps, val_eps)]
+                              connectors=cfg.connectors, outcomes=None, image_features=image_features(policy_config),
+                              episodes=eps) if eps else None for eps in (train_eps, val_eps)]
     train_set, val_set = datasets
     if train_set is None:
         raise TrainingError(f"{cfg.dataset}: no episode to train on"
