@@ -139,13 +139,12 @@ PRESETS = {
     "full": StudyConfig(out="runs/study_v6", epochs=60, finetune_epochs=15, finetune_lr=5e-5,
                         finetune_replay_demos=10, finetune_frozen=("obs_encoder.wrist",),
                         demo_perturbation_std_m=DEMO_PERTURBATION_STD_M, policy_overrides=STUDY_POLICY),
-    # Study v7 (results/soft_gel: V 0.367, V+F 0.900, ContactDP 0.893, 0.260 with tactile zeroed): the gel twist
-    # at its estimate, 0.1 N·m/rad, a demonstrator that centres the plug's actual, tilted tip, and the tactile
-    # policies trained with the pose loss and without dropout. Measured on TE 4-pos (100 DART demos, 40 epochs, 160 episodes, two training seeds; results/README.md,
-    # items 4-5): V+F 0.550; ContactDP 0.722, and 0.247 with its tactile change zeroed. A preview of this preset
-    # at 20 epochs (50 episodes per connector): V+F 0.787, ContactDP 0.847, and 0.320 with tactile zeroed.
-    # Its demos are longer than the stiff gel's (6420 batches in 60 epochs), and 60 epochs would take ~140 min
-    # of training alone; 40 keep the study near 2 hours.
+    # Study v7 (results/soft_gel: V 0.367, V+F 0.900, ContactDP 0.893, 0.260 with tactile zeroed): the gel
+    # twist at its estimate, 0.1 N·m/rad, a demonstrator that centres the plug's actual, tilted tip, and the
+    # tactile policies trained with the pose loss and without dropout. Measured first on TE 4-pos (100 DART
+    # demos, 40 epochs, 160 episodes, two training seeds; results/README.md, items 4-5): V+F 0.550; ContactDP
+    # 0.722, and 0.247 with its tactile change zeroed. Its demos are longer than the stiff gel's (6420 batches
+    # in 60 epochs), and 60 epochs would take ~140 min of training alone; 40 keep the study near 2 hours.
     "soft_gel": StudyConfig(out="runs/study_soft_gel", results="results/soft_gel", epochs=40, finetune_epochs=15,
                             finetune_lr=5e-5, finetune_replay_demos=10, finetune_frozen=("obs_encoder.wrist",),
                             demo_perturbation_std_m=DEMO_PERTURBATION_STD_M, demo_align_actual_tip=True,
