@@ -85,11 +85,11 @@ def _final_depth_mm(episode) -> float | None:
     """How far the plug had entered the socket when the episode ended, from the recorded mated height
     (sim logs; approximate by the plug's tilt): ~0 on the socket face, the mating depth when mated."""
     mated = episode.metadata.get("mated_tcp_z_m")
+    if mated is None or "tcp_pose" not in episode.series:
+        return None
     try:
         mating_depth_mm = load_connector(episode.metadata["connector"]).mating_depth_mm
     except (ConfigError, KeyError):
-        return None
-    if mated is None or "tcp_pose" not in episode.series:
         return None
     return mating_depth_mm - (float(episode.series["tcp_pose"].values[-1, 2]) - float(mated)) * 1000.0
 
