@@ -37,15 +37,19 @@ POLICIES = {"vision": ("vision",), "vision+force": ("vision", "force"),
 CONTACTDP = "vision+force+tactile"
 EVAL_SEED = 100_000  # evaluation and fine-tuning seeds never meet the training demos' (0, 1, ...)
 FINETUNE_SEED = 200_000
+DAGGER_SEED = 400_000  # DAgger rollouts: apart from the demos', the evaluation's and the fine-tune recipe's
+# The policies whose failures DAgger targets: those that sense contact, and jam (V cannot tell it is wedged).
+DAGGER_POLICIES = ("vision+force", CONTACTDP)
 STAGES = ("demos", "dataset", "train", "eval", "zero_shot", "finetune", "force_ablation", "tactile_ablation",
-          "replanning", "results")
+          "replanning", "dagger", "results")
 # Input ablations: stage -> (policy, the input zeroed at test time).
 ABLATIONS = {"force_ablation": ("vision+force", "force"), "tactile_ablation": (CONTACTDP, "tactile")}
 PAPER_ACTION_STEPS = 8
 # Settings only one stage reads: changing one reruns that stage from scratch (its directory replaced) instead
 # of refusing to resume the study.
 STAGE_SETTINGS = {"finetune": ("finetune_demos", "finetune_epochs", "finetune_connector", "finetune_lr",
-                               "finetune_replay_demos", "finetune_frozen")}
+                               "finetune_replay_demos", "finetune_frozen"),
+                  "dagger": ("dagger_rollouts", "dagger_epochs", "dagger_lr")}
 
 
 @dataclass(frozen=True)
@@ -80,6 +84,12 @@ class StudyConfig:
     policy_overrides: tuple[tuple[str, object], ...] = ()  # PolicyConfig fields over the preset's
     # PolicyConfig fields over those, for the policies that read tactile only (e.g. the tactile pose loss).
     tactile_policy_overrides: tuple[tuple[str, object], ...] = ()
+    # One DAgger round: each of DAGGER_POLICIES drives this many episodes per in-domain connector while the
+    # expert labels them, then trains on for dagger_epochs on the demos and those rollouts (failures
+    # included) at dagger_lr. 0: no DAgger stage.
+    dagger_rollouts: int = 0
+    dagger_epochs: int = 5
+    dagger_lr: float | None = None
 
     def __post_init__(self) -> None:
         if self.checkpoint not in ("last", "best"):
@@ -93,13 +103,16 @@ class StudyConfig:
         return int(dict(self.policy_overrides).get("n_action_steps", PolicyConfig.preset(self.preset).n_action_steps))
 
     @property
+    def expert_options(self) -> list[str]:
+        """The scripted demonstrator's overrides, less the DART perturbation of what it executes."""
+        return ["align_actual_tip=true"] if self.demo_align_actual_tip else []
+
+    @property
     def demonstrator(self) -> str:
         """The controller spec the demos are collected with."""
-        options = []
+        options = self.expert_options
         if self.demo_perturbation_std_m > 0:
-            options.append(f"perturbation_std_m={self.demo_perturbation_std_m}")
-        if self.demo_align_actual_tip:
-            options.append("align_actual_tip=true")
+            options = [f"perturbation_std_m={self.demo_perturbation_std_m}", *options]
         return "scripted:" + ",".join(options) if options else "scripted"
 
 
@@ -149,13 +162,14 @@ PRESETS = {
                             finetune_lr=5e-5, finetune_replay_demos=10, finetune_frozen=("obs_encoder.wrist",),
                             demo_perturbation_std_m=DEMO_PERTURBATION_STD_M, demo_align_actual_tip=True,
                             sim_settings={"physics": {"grasp_tilt_stiffness_nm_per_rad": 0.1}},
-                            policy_overrides=STUDY_POLICY, tactile_policy_overrides=SOFT_GEL_TACTILE_POLICY),
+                            policy_overrides=STUDY_POLICY, tactile_policy_overrides=SOFT_GEL_TACTILE_POLICY,
+                            dagger_rollouts=50, dagger_epochs=5, dagger_lr=1e-4),
     # The same stages, tiny: the README's main job and a test run it.
     "quick": StudyConfig(out="runs/study_quick", results="runs/study_quick/results", demos_per_connector=3,
                          eval_episodes=2, finetune_demos=2, epochs=1, finetune_epochs=1, finetune_lr=5e-5,
                          finetune_frozen=("obs_encoder.wrist",),
                          batch_size=16, max_batches_per_epoch=4, demo_perturbation_std_m=DEMO_PERTURBATION_STD_M,
-                         policy_overrides=STUDY_POLICY),
+                         policy_overrides=STUDY_POLICY, dagger_rollouts=1, dagger_epochs=1),
 }
 
 
@@ -241,7 +255,7 @@ class Study:
         return self._segment(sorted((self.root / "demos").glob("*.mcap")), self.root / "dataset")
 
     def _train(self, name: str, modalities, dataset: Path, out: Path, epochs: int, init: str | None = None,
-               connectors=None) -> dict:
+               lr: float | None = None, frozen: tuple[str, ...] = (), train_on_failures: bool = False) -> dict:
         from cdp_train.train import TrainConfig, train
 
         start = time.perf_counter()
@@ -254,9 +268,9 @@ class Study:
         overrides = self.cfg.policy_overrides + (self.cfg.tactile_policy_overrides if "tactile" in modalities else ())
         cfg = TrainConfig(dataset=str(dataset), out=str(out), modalities=tuple(modalities), preset=self.cfg.preset,
                           epochs=epochs, batch_size=self.cfg.batch_size, seed=self.cfg.seed, init=init,
-                          connectors=connectors, max_batches_per_epoch=self.cfg.max_batches_per_epoch,
-                          policy_overrides=() if init else overrides,
-                          lr=self.cfg.finetune_lr if init else None, frozen=self.cfg.finetune_frozen if init else ())
+                          max_batches_per_epoch=self.cfg.max_batches_per_epoch,
+                          policy_overrides=() if init else overrides, lr=lr, frozen=frozen,
+                          train_on_failures=train_on_failures)
         summary = train(cfg, progress)
         return {"final_train_loss": summary["final_train_loss"], "final_val_loss": summary["final_val_loss"],
                 "steps": summary["steps"], "wall_s": round(time.perf_counter() - start, 1)}
@@ -295,7 +309,8 @@ class Study:
         self._segment(sorted(demos.glob("*.mcap")) + replayed, self.root / "finetune" / "dataset")
         trained = self._train("finetune", POLICIES[CONTACTDP], self.root / "finetune" / "dataset",
                               self.root / "finetune" / "policy", self.cfg.finetune_epochs,
-                              init=str(self._weights(self.root / "policies" / CONTACTDP)))
+                              init=str(self._weights(self.root / "policies" / CONTACTDP)),
+                              lr=self.cfg.finetune_lr, frozen=self.cfg.finetune_frozen)
         evaluated = self._evaluate(self.root / "finetune" / "policy", self.root / "finetune" / "eval", (connector,))
         return {"train": trained, "eval": evaluated}
 
@@ -319,6 +334,25 @@ class Study:
         return {name: self._collect(self.root / "replanning" / name, IN_DOMAIN, self.cfg.eval_episodes, EVAL_SEED,
                                     f"policy:{self._weights(self.root / 'policies' / name)}"
                                     f"?action_steps={PAPER_ACTION_STEPS}") for name in POLICIES}
+
+    def stage_dagger(self) -> dict:
+        if not self.cfg.dagger_rollouts:
+            self.log("  dagger_rollouts is 0: no DAgger round")
+            return {}
+        expert = "&".join(f"expert={option}" for option in self.cfg.expert_options)
+        demos = sorted((self.root / "demos").glob("*.mcap"))
+        facts = {}
+        for name in DAGGER_POLICIES:
+            weights, work = self._weights(self.root / "policies" / name), self.root / "dagger" / name
+            rollouts = self._collect(work / "rollouts", IN_DOMAIN, self.cfg.dagger_rollouts, DAGGER_SEED,
+                                     f"dagger:{weights}" + (f"?{expert}" if expert else ""))
+            self._segment(demos + sorted((work / "rollouts").glob("*.mcap")), work / "dataset")
+            trained = self._train(f"dagger {name}", POLICIES[name], work / "dataset", work / "policy",
+                                  self.cfg.dagger_epochs, init=str(weights), lr=self.cfg.dagger_lr,
+                                  train_on_failures=True)
+            facts[name] = {"rollouts": rollouts, "train": trained,
+                           "eval": self._evaluate(work / "policy", work / "eval", IN_DOMAIN)}
+        return facts
 
     def stage_results(self) -> dict:
         from cdp_train.study_results import write_results

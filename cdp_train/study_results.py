@@ -72,6 +72,11 @@ class _Runs:
         chosen = [m for m in self.metrics[label] if connectors is None or m.connector in connectors]
         return summarize((label,), chosen)
 
+    def rate_rows(self, labels: Sequence[str], connectors: Sequence[str]) -> list[list[str]]:
+        """Success of each run per connector, then over all of them."""
+        return [[one or "all in-domain", *[format_rate(self.group(label, [one] if one else connectors))
+                                           for label in labels]] for one in [*connectors, None]]
+
 
 def _last_phase(episode) -> str:
     try:
@@ -100,7 +105,15 @@ def _rate(g: GroupMetrics) -> float | None:
 
 def write_results(root: Path, results: Path, cfg, wall_s: dict, environment: dict,
                   log: Callable[[str], None] = print, state_facts: dict | None = None) -> dict:
-    from cdp_train.study import ABLATIONS, CONTACTDP, IN_DOMAIN, OUT_OF_DOMAIN, PAPER_ACTION_STEPS, POLICIES
+    from cdp_train.study import (
+        ABLATIONS,
+        CONTACTDP,
+        DAGGER_POLICIES,
+        IN_DOMAIN,
+        OUT_OF_DOMAIN,
+        PAPER_ACTION_STEPS,
+        POLICIES,
+    )
 
     results.mkdir(parents=True, exist_ok=True)
     state_facts = state_facts or {}
@@ -119,6 +132,9 @@ def write_results(root: Path, results: Path, cfg, wall_s: dict, environment: dic
     replanned = [name for name in POLICIES if (root / "replanning" / name).is_dir()]
     for name in replanned:
         runs.load(f"replanning/{name}", root / "replanning" / name)
+    daggered = [name for name in DAGGER_POLICIES if (root / "dagger" / name / "eval").is_dir()]
+    for name in daggered:
+        runs.load(f"dagger/{name}", root / "dagger" / name / "eval")
 
     tables: list[tuple[str, Table]] = []
     # Table I (the paper's tab:comparison): overall in-domain.
@@ -164,11 +180,7 @@ def write_results(root: Path, results: Path, cfg, wall_s: dict, environment: dic
     tables.append(("table4_finetune", Table(f"{connector}: zero-shot and after fine-tuning ContactDP",
                                              ["demos", *METRIC_HEADERS], rows)))
     for stage, (name, zeroed, label) in ablations.items():
-        rows = []
-        for one in [*IN_DOMAIN, None]:
-            chosen = [one] if one else IN_DOMAIN
-            rows.append([one or "all in-domain", format_rate(runs.group(f"eval/{name}", chosen)),
-                         format_rate(runs.group(label, chosen))])
+        rows = runs.rate_rows([f"eval/{name}", label], IN_DOMAIN)
         change = state_facts.get(stage, {}).get("action_change", {})
         note = ""
         if change.get("relative_change_in_contact") is not None:
@@ -181,13 +193,18 @@ def write_results(root: Path, results: Path, cfg, wall_s: dict, environment: dic
         steps = cfg.action_steps
         header = ["connector"] + [f"{LABELS[n]}, {k} step{'s' * (k > 1)}" for n in replanned
                                   for k in (steps, PAPER_ACTION_STEPS)]
-        rows = []
-        for name in [*IN_DOMAIN, None]:
-            chosen = [name] if name else IN_DOMAIN
-            rows.append([name or "all in-domain", *[format_rate(runs.group(f"{run}/{n}", chosen)) for n in replanned
-                                                    for run in ("eval", "replanning")]])
+        rows = runs.rate_rows([f"{run}/{n}" for n in replanned for run in ("eval", "replanning")], IN_DOMAIN)
         tables.append(("replanning", Table("Success by steps executed per action chunk before re-planning "
                                            f"(the study's {steps}, the paper's {PAPER_ACTION_STEPS})", header, rows)))
+    if daggered:
+        header = ["connector"] + [f"{LABELS[n]}{after}" for n in daggered for after in ("", ", after DAgger")]
+        rows = runs.rate_rows([f"{run}/{n}" for n in daggered for run in ("eval", "dagger")], IN_DOMAIN)
+        rolled = {n: state_facts["dagger"][n]["rollouts"] for n in daggered if n in state_facts.get("dagger", {})}
+        successful = ", ".join(f"{LABELS[n]} {r['successes']}/{r['episodes']}" for n, r in rolled.items())
+        note = (f"One round: {cfg.dagger_rollouts} rollouts per connector of each policy (successful: {successful}), "
+                f"labelled by the scripted expert, then {cfg.dagger_epochs} more epochs on the demos and the "
+                "rollouts, failures included")
+        tables.append(("dagger", Table("Success before and after a round of DAgger", header, rows, note)))
     # Where and why episodes failed.
     rows = []
     for label, failures in runs.failures.items():
@@ -225,6 +242,11 @@ def write_results(root: Path, results: Path, cfg, wall_s: dict, environment: dic
         summary["replanning"] = {name: {str(steps): _rate(runs.group(f"eval/{name}", IN_DOMAIN)),
                                         str(PAPER_ACTION_STEPS): _rate(runs.group(f"replanning/{name}", IN_DOMAIN))}
                                  for name in replanned}
+    if daggered:
+        summary["dagger"] = {"rollouts_per_connector": cfg.dagger_rollouts, "epochs": cfg.dagger_epochs,
+                             **{name: {run: {c: _rate(runs.group(f"{run}/{name}", [c])) for c in IN_DOMAIN}
+                                       | {"overall": _rate(runs.group(f"{run}/{name}", IN_DOMAIN))}
+                                       for run in ("eval", "dagger")} for name in daggered}}
     (results / "summary.json").write_text(json.dumps(summary, indent=2))
     (results / "run_info.json").write_text(json.dumps({"environment": environment, "study": asdict(cfg),
                                                        "seeds": _seeds(cfg), "wall_time_s": wall_s}, indent=2))
@@ -234,12 +256,15 @@ def write_results(root: Path, results: Path, cfg, wall_s: dict, environment: dic
 
 
 def _seeds(cfg) -> dict:
-    from cdp_train.study import EVAL_SEED, FINETUNE_SEED
+    from cdp_train.study import DAGGER_SEED, EVAL_SEED, FINETUNE_SEED
 
-    return {"demos": f"{cfg.seed}..{cfg.seed + cfg.demos_per_connector - 1} per connector",
-            "evaluation": f"{EVAL_SEED}..{EVAL_SEED + cfg.eval_episodes - 1} per connector",
-            "finetune_demos": f"{FINETUNE_SEED}..{FINETUNE_SEED + cfg.finetune_demos - 1}",
-            "training": cfg.seed}
+    seeds = {"demos": f"{cfg.seed}..{cfg.seed + cfg.demos_per_connector - 1} per connector",
+             "evaluation": f"{EVAL_SEED}..{EVAL_SEED + cfg.eval_episodes - 1} per connector",
+             "finetune_demos": f"{FINETUNE_SEED}..{FINETUNE_SEED + cfg.finetune_demos - 1}",
+             "training": cfg.seed}
+    if cfg.dagger_rollouts:
+        seeds["dagger_rollouts"] = f"{DAGGER_SEED}..{DAGGER_SEED + cfg.dagger_rollouts - 1} per connector"
+    return seeds
 
 
 def _csv(table: Table) -> str:

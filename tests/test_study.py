@@ -62,9 +62,20 @@ def test_quick_study_runs_every_stage_resumes_and_feeds_the_notebook(tmp_path, m
     assert set(summary["replanning"]["vision"]) == {"1", "8"}
     replanned = json.loads((tmp_path / "study" / "replanning" / "vision" / "index.json").read_text())["episodes"]
     assert all(r["controller"].endswith("?action_steps=8") for r in replanned)
+    # DAgger: the contact-sensing policies drive, the expert labels, and they train on from their best epoch.
+    assert set(summary["dagger"]) == {"rollouts_per_connector", "epochs", "vision+force", "vision+force+tactile"}
+    assert set(summary["dagger"]["vision+force"]) == {"eval", "dagger"}
+    for name in ("vision+force", "vision+force+tactile"):
+        rolled = json.loads((tmp_path / "study" / "dagger" / name / "rollouts" / "index.json").read_text())["episodes"]
+        assert {r["connector"] for r in rolled} == set(IN_DOMAIN)
+        assert all(r["controller"].startswith("dagger:") and r["controller"].endswith(
+            "/best_checkpoint?expert=align_actual_tip=true") for r in rolled)
+        resumed = json.loads((tmp_path / "study" / "dagger" / name / "policy" / "train_config.json").read_text())
+        assert resumed["train_on_failures"] and resumed["init"].endswith(f"policies/{name}/best_checkpoint")
     assert set(summary["wall_time_s"]) >= {"demos", "dataset", "train", "eval", "zero_shot", "finetune"}
     for name in ("tables.md", "table1_overall.csv", "table2_ablation.csv", "table3_zero_shot.csv",
-                 "table4_finetune.csv", "force_ablation.csv", "tactile_ablation.csv", "replanning.csv", "run_info.json",
+                 "table4_finetune.csv", "force_ablation.csv", "tactile_ablation.csv", "replanning.csv", "dagger.csv",
+                 "run_info.json",
                  "report/report.html"):
         assert (results / name).is_file(), name
     assert "paper: ContactDP" in (results / "tables.md").read_text()
@@ -97,3 +108,4 @@ def test_quick_study_runs_every_stage_resumes_and_feeds_the_notebook(tmp_path, m
     assert (results / "figures" / "in_domain_success.png").is_file()
     assert (results / "figures" / "generalization.png").is_file()
     assert (results / "figures" / "replanning.png").is_file()
+    assert (results / "figures" / "dagger.png").is_file()
