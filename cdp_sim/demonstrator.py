@@ -47,10 +47,14 @@ class DemonstratorConfig:
     # pose. On a grasp soft enough for the plug to tilt in hand the two differ by that tilt, which the
     # wrench barely shows and the fingertip gels do.
     align_actual_tip: bool = False
+    # Once the tip is this deep in the socket, servo the hand to the upright plug's aligned pose instead: the
+    # walls now hold the tip, and centring it only keeps the plug tilted, which wedges it (a jam a policy
+    # gets into and the demonstrator's own path seldom does). 0: never.
+    upright_in_socket_m: float = 0.0
 
     def __post_init__(self) -> None:
-        if self.perturbation_std_m < 0:
-            raise ValueError("demonstrator: perturbation_std_m must be >= 0")
+        if self.perturbation_std_m < 0 or self.upright_in_socket_m < 0:
+            raise ValueError("demonstrator: perturbation_std_m and upright_in_socket_m must be >= 0")
 
 
 @dataclass
@@ -77,6 +81,7 @@ class ScriptedDemonstrator:
         self.phase = PHASES[0]
         self._aligned_xy = np.zeros(2)
         self._tip_error_xy = np.zeros(2)
+        self._tip_depth_m = 0.0
         self._mated_z = 0.0
         self._noise = np.random.default_rng(0)
 
@@ -89,6 +94,7 @@ class ScriptedDemonstrator:
         privileged = info["privileged"]
         self._aligned_xy = np.asarray(privileged["aligned_tcp_xy_m"], dtype=float)
         self._tip_error_xy = np.subtract(privileged["plug_tip_m"][:2], privileged["socket_xy_m"])
+        self._tip_depth_m = -float(privileged["plug_tip_m"][2])  # the socket face is at z = 0
         self._mated_z = float(privileged["mated_tcp_z_m"])
 
     def _filtered_fz(self, obs: dict, info: dict) -> float:
@@ -124,7 +130,8 @@ class ScriptedDemonstrator:
         lateral_force = obs["wrench"][:2].astype(float)
         gain = c.align_gain if self.phase == "alignment" else c.insertion_align_gain
         guidance = np.clip(c.force_guidance_m_per_n * lateral_force, -c.force_guidance_max_m, c.force_guidance_max_m)
-        error = self._tip_error_xy if c.align_actual_tip else tcp[:2] - self._aligned_xy
+        in_socket = 0 < c.upright_in_socket_m <= self._tip_depth_m
+        error = self._tip_error_xy if c.align_actual_tip and not in_socket else tcp[:2] - self._aligned_xy
         action[:2] = -gain * error + guidance
         if self.phase == "alignment":
             # Force control on z: put the compliant axis' target where its spring presses press_force_n.

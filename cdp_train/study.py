@@ -49,7 +49,7 @@ PAPER_ACTION_STEPS = 8
 # of refusing to resume the study.
 STAGE_SETTINGS = {"finetune": ("finetune_demos", "finetune_epochs", "finetune_connector", "finetune_lr",
                                "finetune_replay_demos", "finetune_frozen"),
-                  "dagger": ("dagger_rollouts", "dagger_epochs", "dagger_lr")}
+                  "dagger": ("dagger_rollouts", "dagger_epochs", "dagger_lr", "dagger_expert_overrides")}
 
 
 @dataclass(frozen=True)
@@ -90,6 +90,8 @@ class StudyConfig:
     dagger_rollouts: int = 0
     dagger_epochs: int = 5
     dagger_lr: float | None = None
+    # Scripted-controller overrides, over the demonstrator's, for the expert that labels the rollouts.
+    dagger_expert_overrides: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         if self.checkpoint not in ("last", "best"):
@@ -137,6 +139,12 @@ DEMO_PERTURBATION_STD_M = 0.0003
 # 0.035 without it), so dropout is not needed, and without dropout the policy acts on what the gels show.
 SOFT_GEL_TACTILE_POLICY = (("tactile_dropout", 0.0), ("tactile_pose_loss_weight", 1.0))
 
+# DAgger's expert stands the plug upright once its tip is 0.5 mm into the socket. Measured on study v7's V+F
+# policy: taking over its 15 failed evaluation episodes after 4 s (the plugs jammed), the demonstrator inserts
+# 5 of them and the upright expert 11. One DAgger round labelled by the demonstrator itself lowered V+F from
+# 0.900 to 0.773 and ContactDP from 0.893 to 0.860 (fewer newtons, more timeouts).
+UPRIGHT_IN_SOCKET_M = 0.0005
+
 PRESETS = {
     # Our demos are ~20 policy steps long (the paper's real ones ~25 s), so the paper's 10 epochs would be
     # under a thousand gradient steps here; 60 epochs (~6000 steps) is the budget every policy gets. The
@@ -163,7 +171,8 @@ PRESETS = {
                             demo_perturbation_std_m=DEMO_PERTURBATION_STD_M, demo_align_actual_tip=True,
                             sim_settings={"physics": {"grasp_tilt_stiffness_nm_per_rad": 0.1}},
                             policy_overrides=STUDY_POLICY, tactile_policy_overrides=SOFT_GEL_TACTILE_POLICY,
-                            dagger_rollouts=50, dagger_epochs=5, dagger_lr=1e-4),
+                            dagger_rollouts=50, dagger_epochs=5, dagger_lr=1e-4,
+                            dagger_expert_overrides=(f"upright_in_socket_m={UPRIGHT_IN_SOCKET_M}",)),
     # The same stages, tiny: the README's main job and a test run it.
     "quick": StudyConfig(out="runs/study_quick", results="runs/study_quick/results", demos_per_connector=3,
                          eval_episodes=2, finetune_demos=2, epochs=1, finetune_epochs=1, finetune_lr=5e-5,
@@ -339,7 +348,8 @@ class Study:
         if not self.cfg.dagger_rollouts:
             self.log("  dagger_rollouts is 0: no DAgger round")
             return {}
-        expert = "&".join(f"expert={option}" for option in self.cfg.expert_options)
+        expert = "&".join(f"expert={option}" for option in [*self.cfg.expert_options,
+                                                             *self.cfg.dagger_expert_overrides])
         demos = sorted((self.root / "demos").glob("*.mcap"))
         facts = {}
         for name in DAGGER_POLICIES:

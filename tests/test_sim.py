@@ -289,6 +289,34 @@ def test_demonstrator_can_centre_the_tilted_tip_instead_of_the_upright_one():
         make_scripted_controller(env, "align_actual_tip=yes")
 
 
+def test_demonstrator_standing_the_plug_upright_in_the_socket_frees_a_wedged_plug_sooner():
+    """The hand drifts 2 mm sideways once the tip is 1 mm in, as a policy's does before it jams; the tilted
+    plug wedges. Servoing the hand upright over the socket from then on frees it faster than centring the tip."""
+    from cdp_sim.config import PhysicsConfig, SimConfig
+
+    env = InsertionEnv("te_mini_umnl_4", SimConfig(physics=PhysicsConfig(grasp_tilt_stiffness_nm_per_rad=0.1)))
+
+    def insertion_time_after_drift(argument):
+        demo = make_scripted_controller(env, argument)
+        obs, info = env.reset(seed=0)
+        demo.reset(obs, info)
+        drifted = 0
+        for _ in range(120):
+            action = demo.act(obs, info).action.copy()
+            if -info["privileged"]["plug_tip_m"][2] > 0.001 and drifted < 4:
+                action[:] = [0.0005, 0.0, -0.001]
+                drifted += 1
+            obs, _, terminated, truncated, info = env.step(action)
+            if terminated or truncated:
+                break
+        assert drifted == 4 and info["success"], argument
+        return info["time_s"]
+
+    tip_centred = insertion_time_after_drift("align_actual_tip=true")
+    upright = insertion_time_after_drift("align_actual_tip=true,upright_in_socket_m=0.0005")
+    assert upright < 0.7 * tip_centred, (upright, tip_centred)
+
+
 def test_env_passes_gymnasium_checker():
     env = InsertionEnv("usb_a")
     with warnings.catch_warnings():

@@ -22,7 +22,8 @@ def test_quick_study_runs_every_stage_resumes_and_feeds_the_notebook(tmp_path, m
                               batch_size=4, workers=1, policy_overrides=(*TINY, ("n_action_steps", 1)),
                               checkpoint="best", finetune_replay_demos=1, finetune_frozen=(),
                               sim_settings={"physics": {"grasp_tilt_stiffness_nm_per_rad": 0.3}},
-                              demo_align_actual_tip=True, tactile_policy_overrides=(("tactile_pose_loss_weight", 1.0),))
+                              demo_align_actual_tip=True, tactile_policy_overrides=(("tactile_pose_loss_weight", 1.0),),
+                              dagger_expert_overrides=("upright_in_socket_m=0.0005",))
     lines = []
     state = Study(cfg, log=lines.append).run()
     assert all(state["stages"][s]["done"] for s in STAGES)
@@ -69,7 +70,7 @@ def test_quick_study_runs_every_stage_resumes_and_feeds_the_notebook(tmp_path, m
         rolled = json.loads((tmp_path / "study" / "dagger" / name / "rollouts" / "index.json").read_text())["episodes"]
         assert {r["connector"] for r in rolled} == set(IN_DOMAIN)
         assert all(r["controller"].startswith("dagger:") and r["controller"].endswith(
-            "/best_checkpoint?expert=align_actual_tip=true") for r in rolled)
+            "/best_checkpoint?expert=align_actual_tip=true&expert=upright_in_socket_m=0.0005") for r in rolled)
         resumed = json.loads((tmp_path / "study" / "dagger" / name / "policy" / "train_config.json").read_text())
         assert resumed["train_on_failures"] and resumed["init"].endswith(f"policies/{name}/best_checkpoint")
     assert set(summary["wall_time_s"]) >= {"demos", "dataset", "train", "eval", "zero_shot", "finetune"}
