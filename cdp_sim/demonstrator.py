@@ -77,6 +77,7 @@ class ScriptedDemonstrator:
     def __init__(self, controller: ControllerConfig, cfg: DemonstratorConfig | None = None):
         self.cfg = cfg or DemonstratorConfig()
         self.stiffness_z = controller.stiffness_z_n_per_m
+        self.max_increment_m = controller.max_increment_m
         self.dt_s = 1.0 / controller.policy_rate_hz
         self.phase = PHASES[0]
         self._aligned_xy = np.zeros(2)
@@ -139,7 +140,9 @@ class ScriptedDemonstrator:
         elif tcp[2] > self._mated_z + c.mated_margin_m:
             advanced = target[2] - c.insertion_speed_m_s * self.dt_s
             action[2] = max(advanced, tcp[2] - c.insertion_force_n / self.stiffness_z) - target[2]
-        return DemonstratorStep(action, self.phase)
+        # What the controller would apply: where a policy has pushed the target deep, the back-off to
+        # press_force_n can be many millimetres, and a label that large only distorts a policy's action scale.
+        return DemonstratorStep(np.clip(action, -self.max_increment_m, self.max_increment_m), self.phase)
 
 
 def make_scripted_controller(env, argument: str | None) -> ScriptedDemonstrator:

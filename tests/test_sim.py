@@ -317,6 +317,23 @@ def test_demonstrator_standing_the_plug_upright_in_the_socket_frees_a_wedged_plu
     assert upright < 0.7 * tip_centred, (upright, tip_centred)
 
 
+def test_demonstrator_labels_a_hard_press_with_a_back_off_the_controller_can_apply():
+    """A policy that keeps pressing on the socket face drives the target far below the hand; the expert's
+    label (press only press_force_n) then backs off, by no more than the controller's increment limit."""
+    env = InsertionEnv("te_mini_umnl_4")
+    expert = ScriptedDemonstrator(env.cfg.controller)
+    obs, info = env.reset(seed=0)
+    expert.reset(obs, info)
+    for _ in range(40):
+        label = expert.act(obs, info)
+        obs, _, terminated, truncated, info = env.step(np.array([0.0, 0.0, -0.002]))  # the hand presses on
+        if terminated or truncated:
+            break
+    assert expert.phase == "alignment" and obs["tcp_pos"][2] - obs["target_pos"][2] > 0.01
+    limit = env.cfg.controller.max_increment_m
+    assert np.abs(label.action).max() <= limit and label.action[2] == pytest.approx(limit)
+
+
 def test_env_passes_gymnasium_checker():
     env = InsertionEnv("usb_a")
     with warnings.catch_warnings():
