@@ -142,7 +142,9 @@ SOFT_GEL_TACTILE_POLICY = (("tactile_dropout", 0.0), ("tactile_pose_loss_weight"
 # DAgger's expert stands the plug upright once its tip is 0.5 mm into the socket. Measured on study v7's V+F
 # policy: taking over its 15 failed evaluation episodes after 4 s (the plugs jammed), the demonstrator inserts
 # 5 of them and the upright expert 11. One DAgger round labelled by the demonstrator itself lowered V+F from
-# 0.900 to 0.773 and ContactDP from 0.893 to 0.860 (fewer newtons, more timeouts).
+# 0.900 to 0.773 and ContactDP from 0.893 to 0.860 (fewer newtons, more timeouts). With this expert (and labels
+# clipped to the controller's limit) the round gives V+F 0.867 and ContactDP 0.780, V+F trained as long on the
+# demos alone 0.873: one round of 150 rollouts holds too few jams (8 and 16) to teach the recovery.
 UPRIGHT_IN_SOCKET_M = 0.0005
 
 PRESETS = {
