@@ -3,6 +3,7 @@ plots (through cdp-report), ``summary.json`` and the record of how it was run.""
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 from collections import defaultdict
@@ -86,6 +87,11 @@ def _last_phase(episode) -> str:
     return next((p for p in reversed(phases) if p not in ("success", "failure")), phases[-1])
 
 
+@functools.cache
+def _mating_depth_mm(connector: str) -> float:
+    return load_connector(connector).mating_depth_mm
+
+
 def _final_depth_mm(episode) -> float | None:
     """How far the plug had entered the socket when the episode ended, from the recorded mated height
     (sim logs; approximate by the plug's tilt): ~0 on the socket face, the mating depth when mated."""
@@ -93,7 +99,7 @@ def _final_depth_mm(episode) -> float | None:
     if mated is None or "tcp_pose" not in episode.series:
         return None
     try:
-        mating_depth_mm = load_connector(episode.metadata["connector"]).mating_depth_mm
+        mating_depth_mm = _mating_depth_mm(episode.metadata["connector"])
     except (ConfigError, KeyError):
         return None
     return mating_depth_mm - (float(episode.series["tcp_pose"].values[-1, 2]) - float(mated)) * 1000.0
