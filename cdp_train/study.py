@@ -77,6 +77,9 @@ class StudyConfig:
     demo_perturbation_std_m: float = 0.0
     # The demonstrator centres the plug's actual, tilted tip over the socket instead of the upright one.
     demo_align_actual_tip: bool = False
+    # Once the plug's tip is this deep in the socket, the demonstrator stands the plug upright (see
+    # DemonstratorConfig.upright_in_socket_m); 0: never.
+    demo_upright_in_socket_m: float = 0.0
     # SimConfig tables over the defaults, as in a cdp-collect --config file: {"physics": {...}}.
     sim_settings: dict = field(default_factory=dict)
     # Which weights of a training run are evaluated: "last" epoch, or "best" validation loss (early stopping).
@@ -107,7 +110,8 @@ class StudyConfig:
     @property
     def expert_options(self) -> list[str]:
         """The scripted demonstrator's overrides, less the DART perturbation of what it executes."""
-        return ["align_actual_tip=true"] if self.demo_align_actual_tip else []
+        return ((["align_actual_tip=true"] if self.demo_align_actual_tip else [])
+                + ([f"upright_in_socket_m={self.demo_upright_in_socket_m}"] if self.demo_upright_in_socket_m else []))
 
     @property
     def demonstrator(self) -> str:
@@ -146,6 +150,25 @@ SOFT_GEL_TACTILE_POLICY = (("tactile_dropout", 0.0), ("tactile_pose_loss_weight"
 # clipped to the controller's limit) the round gives V+F 0.867 and ContactDP 0.780, V+F trained as long on the
 # demos alone 0.873: one round of 150 rollouts holds too few jams (8 and 16) to teach the recovery.
 UPRIGHT_IN_SOCKET_M = 0.0005
+# Study v8's demonstrator stands the plug upright once its tip is 1.6 mm into the socket, below every in-domain
+# chamfer (TE 15-pos's is 1 mm deep; at 0.5 mm, inside it, 3 of 20 TE 15-pos demos timed out). DART demos on
+# seeds 0-49 per connector: 147 of 150 inserted (the v7 demonstrator 146), in 2.13-2.28 s (2.38-2.61 s), peak
+# Fz 2.0-2.1 N (2.4-2.5 N).
+UPRIGHT_DEMO_IN_SOCKET_M = 0.0016
+
+# Study v7 (results/soft_gel: V 0.367, V+F 0.900, ContactDP 0.893, 0.260 with tactile zeroed): the gel twist at
+# its estimate, 0.1 N·m/rad, a demonstrator that centres the plug's actual, tilted tip, and the tactile policies
+# trained with the pose loss and without dropout. Measured first on TE 4-pos (100 DART demos, 40 epochs, 160
+# episodes, two training seeds; results/README.md, items 4-5): V+F 0.550; ContactDP 0.722, and 0.247 with its
+# tactile change zeroed. Its demos are longer than the stiff gel's (6420 batches in 60 epochs), and 60 epochs
+# would take ~140 min of training alone; 40 keep the study near 2 hours.
+SOFT_GEL = StudyConfig(out="runs/study_soft_gel", results="results/soft_gel", epochs=40, finetune_epochs=15,
+                       finetune_lr=5e-5, finetune_replay_demos=10, finetune_frozen=("obs_encoder.wrist",),
+                       demo_perturbation_std_m=DEMO_PERTURBATION_STD_M, demo_align_actual_tip=True,
+                       sim_settings={"physics": {"grasp_tilt_stiffness_nm_per_rad": 0.1}},
+                       policy_overrides=STUDY_POLICY, tactile_policy_overrides=SOFT_GEL_TACTILE_POLICY,
+                       dagger_rollouts=50, dagger_epochs=5, dagger_lr=1e-4,
+                       dagger_expert_overrides=(f"upright_in_socket_m={UPRIGHT_IN_SOCKET_M}",))
 
 PRESETS = {
     # Our demos are ~20 policy steps long (the paper's real ones ~25 s), so the paper's 10 epochs would be
@@ -162,19 +185,11 @@ PRESETS = {
     "full": StudyConfig(out="runs/study_v6", epochs=60, finetune_epochs=15, finetune_lr=5e-5,
                         finetune_replay_demos=10, finetune_frozen=("obs_encoder.wrist",),
                         demo_perturbation_std_m=DEMO_PERTURBATION_STD_M, policy_overrides=STUDY_POLICY),
-    # Study v7 (results/soft_gel: V 0.367, V+F 0.900, ContactDP 0.893, 0.260 with tactile zeroed): the gel
-    # twist at its estimate, 0.1 N·m/rad, a demonstrator that centres the plug's actual, tilted tip, and the
-    # tactile policies trained with the pose loss and without dropout. Measured first on TE 4-pos (100 DART
-    # demos, 40 epochs, 160 episodes, two training seeds; results/README.md, items 4-5): V+F 0.550; ContactDP
-    # 0.722, and 0.247 with its tactile change zeroed. Its demos are longer than the stiff gel's (6420 batches
-    # in 60 epochs), and 60 epochs would take ~140 min of training alone; 40 keep the study near 2 hours.
-    "soft_gel": StudyConfig(out="runs/study_soft_gel", results="results/soft_gel", epochs=40, finetune_epochs=15,
-                            finetune_lr=5e-5, finetune_replay_demos=10, finetune_frozen=("obs_encoder.wrist",),
-                            demo_perturbation_std_m=DEMO_PERTURBATION_STD_M, demo_align_actual_tip=True,
-                            sim_settings={"physics": {"grasp_tilt_stiffness_nm_per_rad": 0.1}},
-                            policy_overrides=STUDY_POLICY, tactile_policy_overrides=SOFT_GEL_TACTILE_POLICY,
-                            dagger_rollouts=50, dagger_epochs=5, dagger_lr=1e-4,
-                            dagger_expert_overrides=(f"upright_in_socket_m={UPRIGHT_IN_SOCKET_M}",)),
+    "soft_gel": SOFT_GEL,
+    # Study v8: study v7 with demos (and so DAgger labels) from the demonstrator that stands the plug upright
+    # in the socket, as the expert that freed most of v7's jams did.
+    "upright": dataclasses.replace(SOFT_GEL, out="runs/study_upright", results="results/upright",
+                                   demo_upright_in_socket_m=UPRIGHT_DEMO_IN_SOCKET_M, dagger_expert_overrides=()),
     # The same stages, tiny: the README's main job and a test run it.
     "quick": StudyConfig(out="runs/study_quick", results="runs/study_quick/results", demos_per_connector=3,
                          eval_episodes=2, finetune_demos=2, epochs=1, finetune_epochs=1, finetune_lr=5e-5,
@@ -265,6 +280,16 @@ class Study:
     def stage_dataset(self) -> dict:
         return self._segment(sorted((self.root / "demos").glob("*.mcap")), self.root / "dataset")
 
+    def _extend_dataset(self, files: list[Path], dataset: Path) -> dict:
+        """The study's demo dataset and ``files`` in ``dataset``: the demos' shards are linked (the writer
+        never changes a written shard, it adds new ones), only ``files`` are segmented."""
+        if not dataset.is_dir():
+            staging = dataset.with_name(f".{dataset.name}.staging")
+            shutil.rmtree(staging, ignore_errors=True)
+            shutil.copytree(self.root / "dataset", staging, copy_function=os.link)
+            staging.rename(dataset)
+        return self._segment(files, dataset)
+
     def _train(self, name: str, modalities, dataset: Path, out: Path, epochs: int, init: str | None = None,
                lr: float | None = None, frozen: tuple[str, ...] = (), train_on_failures: bool = False) -> dict:
         from cdp_train.train import TrainConfig, train
@@ -352,13 +377,12 @@ class Study:
             return {}
         expert = "&".join(f"expert={option}" for option in [*self.cfg.expert_options,
                                                              *self.cfg.dagger_expert_overrides])
-        demos = sorted((self.root / "demos").glob("*.mcap"))
         facts = {}
         for name in DAGGER_POLICIES:
             weights, work = self._weights(self.root / "policies" / name), self.root / "dagger" / name
             rollouts = self._collect(work / "rollouts", IN_DOMAIN, self.cfg.dagger_rollouts, DAGGER_SEED,
                                      f"dagger:{weights}" + (f"?{expert}" if expert else ""))
-            self._segment(demos + sorted((work / "rollouts").glob("*.mcap")), work / "dataset")
+            self._extend_dataset(sorted((work / "rollouts").glob("*.mcap")), work / "dataset")
             trained = self._train(f"dagger {name}", POLICIES[name], work / "dataset", work / "policy",
                                   self.cfg.dagger_epochs, init=str(weights), lr=self.cfg.dagger_lr,
                                   train_on_failures=True)

@@ -22,7 +22,8 @@ def test_quick_study_runs_every_stage_resumes_and_feeds_the_notebook(tmp_path, m
                               batch_size=4, workers=1, policy_overrides=(*TINY, ("n_action_steps", 1)),
                               checkpoint="best", finetune_replay_demos=1, finetune_frozen=(),
                               sim_settings={"physics": {"grasp_tilt_stiffness_nm_per_rad": 0.3}},
-                              demo_align_actual_tip=True, tactile_policy_overrides=(("tactile_pose_loss_weight", 1.0),),
+                              demo_align_actual_tip=True, demo_upright_in_socket_m=0.0016,
+                              tactile_policy_overrides=(("tactile_pose_loss_weight", 1.0),),
                               dagger_expert_overrides=("upright_in_socket_m=0.0005",))
     lines = []
     state = Study(cfg, log=lines.append).run()
@@ -34,7 +35,8 @@ def test_quick_study_runs_every_stage_resumes_and_feeds_the_notebook(tmp_path, m
     assert all(c.endswith("/best_checkpoint") for c in controllers), controllers
     assert any("no validation split" in line and "finetune" in line for line in lines)
     demo = read_episode(next((tmp_path / "study" / "demos").glob("*.mcap")))
-    assert demo.metadata["controller"] == "scripted:perturbation_std_m=0.0003,align_actual_tip=true"  # DART demos
+    assert demo.metadata["controller"] == ("scripted:perturbation_std_m=0.0003,align_actual_tip=true,"
+                                           "upright_in_socket_m=0.0016")  # DART demos
     assert demo.metadata["controller_config"]["perturbation_std_m"] == 0.0003
     # The study's simulator settings reach every episode, and the pose loss only the policy that reads tactile.
     rollout = read_episode(next((tmp_path / "study" / "eval" / "vision").glob("*.mcap")))
@@ -70,7 +72,15 @@ def test_quick_study_runs_every_stage_resumes_and_feeds_the_notebook(tmp_path, m
         rolled = json.loads((tmp_path / "study" / "dagger" / name / "rollouts" / "index.json").read_text())["episodes"]
         assert {r["connector"] for r in rolled} == set(IN_DOMAIN)
         assert all(r["controller"].startswith("dagger:") and r["controller"].endswith(
-            "/best_checkpoint?expert=align_actual_tip=true&expert=upright_in_socket_m=0.0005") for r in rolled)
+            "/best_checkpoint?expert=align_actual_tip=true&expert=upright_in_socket_m=0.0016"
+            "&expert=upright_in_socket_m=0.0005") for r in rolled)  # the stage's override after the demos'
+        # It trains on the study's demo dataset, linked rather than segmented again, and its rollouts.
+        # (The tiny policies' rollouts never touch the socket, so the segmenter skips them.)
+        dataset, demo_dataset = tmp_path / "study" / "dagger" / name / "dataset", tmp_path / "study" / "dataset"
+        demo_episodes = json.loads((demo_dataset / "manifest.json").read_text())["episodes"]
+        episodes = json.loads((dataset / "manifest.json").read_text())["episodes"]
+        assert episodes[:len(demo_episodes)] == demo_episodes
+        assert (dataset / demo_episodes[0]["shard"]).samefile(demo_dataset / demo_episodes[0]["shard"])
         resumed = json.loads((tmp_path / "study" / "dagger" / name / "policy" / "train_config.json").read_text())
         assert resumed["train_on_failures"] and resumed["init"].endswith(f"policies/{name}/best_checkpoint")
     assert set(summary["wall_time_s"]) >= {"demos", "dataset", "train", "eval", "zero_shot", "finetune"}
