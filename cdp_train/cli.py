@@ -13,7 +13,7 @@ import click
 
 from cdp_train.checkpoint import CheckpointError
 from cdp_train.configuration import MODALITIES, PRESETS, PolicyConfig, PolicyConfigError
-from cdp_train.train import TrainConfig, TrainingError, train
+from cdp_train.train import BatchEta, TrainConfig, TrainingError, train
 
 
 def _fail(message: str) -> None:
@@ -23,15 +23,15 @@ def _fail(message: str) -> None:
 
 class _Progress:
     def __init__(self) -> None:
-        self.start = time.perf_counter()
+        self.eta = BatchEta()
         self.last = 0.0
 
     def __call__(self, done: int, total: int, message: str) -> None:
+        eta = self.eta(done, total)  # every batch: the first one seen marks where a resumed run starts
         now = time.perf_counter()
         if now - self.last < 1.0 and done != total:
             return
         self.last = now
-        eta = (now - self.start) / done * (total - done)
         click.echo(f"\r{message}: batch {done}/{total}  ETA {eta:6.0f} s", nl=done == total, err=True)
 
 

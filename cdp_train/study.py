@@ -292,14 +292,14 @@ class Study:
 
     def _train(self, name: str, modalities, dataset: Path, out: Path, epochs: int, init: str | None = None,
                lr: float | None = None, frozen: tuple[str, ...] = (), train_on_failures: bool = False) -> dict:
-        from cdp_train.train import TrainConfig, train
+        from cdp_train.train import BatchEta, TrainConfig, train
 
-        start = time.perf_counter()
+        start, eta = time.perf_counter(), BatchEta()
 
         def progress(done: int, total: int, message: str) -> None:
+            seconds_left = eta(done, total)
             if done % 50 == 0 or done == total:
-                eta = (time.perf_counter() - start) / done * (total - done)
-                self.log(f"  {name}: {message}, batch {done}/{total}, ETA {eta:.0f} s")
+                self.log(f"  {name}: {message}, batch {done}/{total}, ETA {seconds_left:.0f} s")
 
         overrides = self.cfg.policy_overrides + (self.cfg.tactile_policy_overrides if "tactile" in modalities else ())
         cfg = TrainConfig(dataset=str(dataset), out=str(out), modalities=tuple(modalities), preset=self.cfg.preset,

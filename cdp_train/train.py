@@ -189,6 +189,21 @@ def _evaluate(model: DiffusionPolicy, loader, seed: int) -> float | None:
     return total / max(n, 1)
 
 
+class BatchEta:
+    """Seconds left in a run at the pace of the batches this process has trained: a resumed run's
+    earlier batches took no time here, so they do not count."""
+
+    def __init__(self, clock=time.perf_counter) -> None:
+        self.clock = clock
+        self.start = clock()
+        self.done_before: int | None = None
+
+    def __call__(self, done: int, total: int) -> float:
+        if self.done_before is None:
+            self.done_before = done - 1
+        return (self.clock() - self.start) / (done - self.done_before) * (total - done)
+
+
 def train(cfg: TrainConfig, progress=None) -> dict:
     """Train (or resume) a run; returns its summary. ``progress(done, total, message)`` reports batches."""
     ddp = _Distributed()

@@ -19,7 +19,7 @@ from cdp_sim.rollout import run_episode
 from cdp_train.checkpoint import load_policy
 from cdp_train.cli import main as train_main
 from cdp_train.runner import PolicyController
-from cdp_train.train import TrainConfig, TrainingError, split_episodes, train
+from cdp_train.train import BatchEta, TrainConfig, TrainingError, split_episodes, train
 
 TINY = (("vit_hidden_dim", 32), ("vit_num_layers", 1), ("vit_num_heads", 2), ("vit_mlp_dim", 32),
         ("unet_down_dims", (16, 32)), ("diffusion_step_embed_dim", 16), ("tactile_width", 16),
@@ -66,6 +66,13 @@ def test_training_writes_a_run_directory(dataset, tmp_path):
     best = json.loads((run / "best_checkpoint" / "config.json").read_text())["extra"]
     assert best["epoch"] == best_epoch and (run / "best_checkpoint" / "ema.safetensors").is_file()
     load_policy(run / "best_checkpoint")
+
+
+def test_eta_of_a_resumed_run_is_paced_by_the_batches_trained_since_the_resume():
+    clock = iter([0.0, 2.0, 4.0])
+    eta = BatchEta(clock=lambda: next(clock))
+    assert eta(1001, 2000) == pytest.approx(2.0 * 999)  # one batch in 2 s; 999 to go
+    assert eta(1002, 2000) == pytest.approx(2.0 * 998)
 
 
 def test_resume_after_a_kill_gives_the_uninterrupted_result(dataset, tmp_path):
