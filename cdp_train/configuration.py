@@ -65,7 +65,7 @@ class PolicyConfig:
     tactile_augment_std: float = 0.0
     # Training-time probability, per sample, that the tactile differences are replaced by zeros (no change
     # since the first frame): the policy must act from vision and force alone then, so tactile can only
-    # refine what they give rather than stand in for them (measured in results/README.md).
+    # refine what they give rather than stand in for them (measured in results/history.md).
     tactile_dropout: float = 0.0
     # Weight of an auxiliary training loss (0 = off): a linear head on the tactile features predicts how far
     # the plug tip has moved in hand since the first frame (mm, the simulator's privileged.plug_in_hand), so

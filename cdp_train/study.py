@@ -159,7 +159,7 @@ UPRIGHT_DEMO_IN_SOCKET_M = 0.0016
 # Study v7 (results/soft_gel: V 0.367, V+F 0.900, ContactDP 0.893, 0.260 with tactile zeroed): the gel twist at
 # its estimate, 0.1 N·m/rad, a demonstrator that centres the plug's actual, tilted tip, and the tactile policies
 # trained with the pose loss and without dropout. Measured first on TE 4-pos (100 DART demos, 40 epochs, 160
-# episodes, two training seeds; results/README.md, items 4-5): V+F 0.550; ContactDP 0.722, and 0.247 with its
+# episodes, two training seeds; results/study_v6.md, items 4-5): V+F 0.550; ContactDP 0.722, and 0.247 with its
 # tactile change zeroed. Its demos are longer than the stiff gel's (6420 batches in 60 epochs), and 60 epochs
 # would take ~140 min of training alone; 40 keep the study near 2 hours.
 SOFT_GEL = StudyConfig(out="runs/study_soft_gel", results="results/soft_gel", epochs=40, finetune_epochs=15,
