@@ -186,8 +186,10 @@ PRESETS = {
                         finetune_replay_demos=10, finetune_frozen=("obs_encoder.wrist",),
                         demo_perturbation_std_m=DEMO_PERTURBATION_STD_M, policy_overrides=STUDY_POLICY),
     "soft_gel": SOFT_GEL,
-    # Study v8: study v7 with demos (and so DAgger labels) from the demonstrator that stands the plug upright
-    # in the socket, as the expert that freed most of v7's jams did.
+    # Study v8 (results/upright: V 0.447, V+F 0.867, ContactDP 0.887, 0.200 with tactile zeroed): study v7 with
+    # demos (and so DAgger labels) from the demonstrator that stands the plug upright in the socket, as the
+    # expert that freed most of v7's jams did. Its DAgger round lifts V+F to 0.953 and ContactDP to 0.927, against
+    # 0.873 and 0.860 for as many steps on the demos alone.
     "upright": dataclasses.replace(SOFT_GEL, out="runs/study_upright", results="results/upright",
                                    demo_upright_in_socket_m=UPRIGHT_DEMO_IN_SOCKET_M, dagger_expert_overrides=()),
     # The same stages, tiny: the README's main job and a test run it.
