@@ -10,6 +10,7 @@ Stages (each skipped when already done; every stage is itself resumable):
   force_ablation  the vision+force policy with its force input zeroed: do its actions and success change?
   tactile_ablation  ContactDP with its tactile input zeroed (o(t) - o(0) = 0), the same questions
   replanning  every policy executing the paper's 8 steps of each chunk before re-planning, against the study's
+  dagger     rounds of DAgger: V+F and ContactDP drive, the scripted expert labels, they train on
   results    the paper's tables with our numbers beside theirs, plots, summary.json
 """
 
@@ -38,6 +39,7 @@ CONTACTDP = "vision+force+tactile"
 EVAL_SEED = 100_000  # evaluation and fine-tuning seeds never meet the training demos' (0, 1, ...)
 FINETUNE_SEED = 200_000
 DAGGER_SEED = 400_000  # DAgger rollouts: apart from the demos', the evaluation's and the fine-tune recipe's
+DAGGER_ROUND_SEEDS = 10_000  # round r rolls out from DAGGER_SEED + (r - 1) * DAGGER_ROUND_SEEDS
 # The policies whose failures DAgger targets: those that sense contact, and jam (V cannot tell it is wedged).
 DAGGER_POLICIES = ("vision+force", CONTACTDP)
 STAGES = ("demos", "dataset", "train", "eval", "zero_shot", "finetune", "force_ablation", "tactile_ablation",
@@ -50,6 +52,8 @@ PAPER_ACTION_STEPS = 8
 STAGE_SETTINGS = {"finetune": ("finetune_demos", "finetune_epochs", "finetune_connector", "finetune_lr",
                                "finetune_replay_demos", "finetune_frozen"),
                   "dagger": ("dagger_rollouts", "dagger_epochs", "dagger_lr", "dagger_expert_overrides")}
+# Settings that add or drop rounds of a stage: changing one reruns the stage, keeping its finished rounds.
+STAGE_ROUNDS = {"dagger": "dagger_rounds"}
 
 
 @dataclass(frozen=True)
@@ -87,10 +91,11 @@ class StudyConfig:
     policy_overrides: tuple[tuple[str, object], ...] = ()  # PolicyConfig fields over the preset's
     # PolicyConfig fields over those, for the policies that read tactile only (e.g. the tactile pose loss).
     tactile_policy_overrides: tuple[tuple[str, object], ...] = ()
-    # One DAgger round: each of DAGGER_POLICIES drives this many episodes per in-domain connector while the
-    # expert labels them, then trains on for dagger_epochs on the demos and those rollouts (failures
-    # included) at dagger_lr. 0: no DAgger stage.
+    # A DAgger round: each of DAGGER_POLICIES drives this many episodes per in-domain connector while the
+    # expert labels them, then trains on from its previous round's weights for dagger_epochs on the demos and
+    # every round's rollouts so far (failures included) at dagger_lr. 0: no DAgger stage.
     dagger_rollouts: int = 0
+    dagger_rounds: int = 1
     dagger_epochs: int = 5
     dagger_lr: float | None = None
     # Scripted-controller overrides, over the demonstrator's, for the expert that labels the rollouts.
@@ -99,6 +104,8 @@ class StudyConfig:
     def __post_init__(self) -> None:
         if self.checkpoint not in ("last", "best"):
             raise ValueError(f"checkpoint must be 'last' or 'best', not {self.checkpoint!r}")
+        if self.dagger_rounds < 1:
+            raise ValueError(f"dagger_rounds must be at least 1, not {self.dagger_rounds}")
 
     @property
     def action_steps(self) -> int:
@@ -188,10 +195,12 @@ PRESETS = {
     "soft_gel": SOFT_GEL,
     # Study v8 (results/upright: V 0.447, V+F 0.867, ContactDP 0.887, 0.200 with tactile zeroed): study v7 with
     # demos (and so DAgger labels) from the demonstrator that stands the plug upright in the socket, as the
-    # expert that freed most of v7's jams did. Its DAgger round lifts V+F to 0.953 and ContactDP to 0.927, against
-    # 0.873 and 0.860 for as many steps on the demos alone.
+    # expert that freed most of v7's jams did. Its first DAgger round lifts V+F to 0.953 and ContactDP to 0.927,
+    # against 0.873 and 0.860 for as many steps on the demos alone; by hand, rounds 2 and 3 gave V+F 0.953, 0.973
+    # and ContactDP 0.947, 0.980.
     "upright": dataclasses.replace(SOFT_GEL, out="runs/study_upright", results="results/upright",
-                                   demo_upright_in_socket_m=UPRIGHT_DEMO_IN_SOCKET_M, dagger_expert_overrides=()),
+                                   demo_upright_in_socket_m=UPRIGHT_DEMO_IN_SOCKET_M, dagger_expert_overrides=(),
+                                   dagger_rounds=3),
     # The same stages, tiny: the README's main job and a test run it.
     "quick": StudyConfig(out="runs/study_quick", results="runs/study_quick/results", demos_per_connector=3,
                          eval_episodes=2, finetune_demos=2, epochs=1, finetune_epochs=1, finetune_lr=5e-5,
@@ -214,7 +223,8 @@ class Study:
         saved = {**_jsonable(StudyConfig()), **self.state["config"]} if "config" in self.state else settings
         changed = {field for field, value in settings.items() if saved[field] != value}
         stale = [stage for stage, fields in STAGE_SETTINGS.items() if changed & set(fields)]
-        if changed - {field for stage in stale for field in STAGE_SETTINGS[stage]}:
+        regrown = [stage for stage, rounds in STAGE_ROUNDS.items() if rounds in changed and stage not in stale]
+        if changed - {field for stage in stale for field in STAGE_SETTINGS[stage]} - set(STAGE_ROUNDS.values()):
             raise ValueError(f"{self._state_path}: this study was started with other settings "
                              f"({', '.join(sorted(changed))}); use another --out")
         self.state["config"] = settings
@@ -222,7 +232,10 @@ class Study:
             self.log(f"[{stage}] its settings changed, so it runs again")
             shutil.rmtree(self.root / stage, ignore_errors=True)
             self.state.get("stages", {}).pop(stage, None)
-        if stale:
+        for stage in regrown:
+            self.log(f"[{stage}] its number of rounds changed, so it runs again; finished rounds are kept")
+            self.state.get("stages", {}).pop(stage, None)
+        if stale or regrown:
             self._save()
 
     # ---------------------------------------------------------------- bookkeeping
@@ -262,7 +275,7 @@ class Study:
             for n, _row in enumerate(run_jobs(todo, out, self.sim, self.cfg.workers, index.add), 1):
                 if n % 10 == 0 or n == len(todo):
                     eta = (time.perf_counter() - start) / n * (len(todo) - n)
-                    self.log(f"  {out.name}: {n}/{len(todo)} episodes, ETA {eta:.0f} s")
+                    self.log(f"  {out.relative_to(self.root)}: {n}/{len(todo)} episodes, ETA {eta:.0f} s")
         rows = list(index.rows.values())
         return {"episodes": len(rows), "successes": sum(r["success"] for r in rows)}
 
@@ -282,13 +295,13 @@ class Study:
     def stage_dataset(self) -> dict:
         return self._segment(sorted((self.root / "demos").glob("*.mcap")), self.root / "dataset")
 
-    def _extend_dataset(self, files: list[Path], dataset: Path) -> dict:
-        """The study's demo dataset and ``files`` in ``dataset``: the demos' shards are linked (the writer
-        never changes a written shard, it adds new ones), only ``files`` are segmented."""
+    def _extend_dataset(self, base: Path, files: list[Path], dataset: Path) -> dict:
+        """The ``base`` dataset and ``files`` in ``dataset``: the base's shards are linked (the writer never
+        changes a written shard, it adds new ones), only ``files`` are segmented."""
         if not dataset.is_dir():
             staging = dataset.with_name(f".{dataset.name}.staging")
             shutil.rmtree(staging, ignore_errors=True)
-            shutil.copytree(self.root / "dataset", staging, copy_function=os.link)
+            shutil.copytree(base, staging, copy_function=os.link)
             staging.rename(dataset)
         return self._segment(files, dataset)
 
@@ -381,15 +394,19 @@ class Study:
                                                              *self.cfg.dagger_expert_overrides])
         facts = {}
         for name in DAGGER_POLICIES:
-            weights, work = self._weights(self.root / "policies" / name), self.root / "dagger" / name
-            rollouts = self._collect(work / "rollouts", IN_DOMAIN, self.cfg.dagger_rollouts, DAGGER_SEED,
-                                     f"dagger:{weights}" + (f"?{expert}" if expert else ""))
-            self._extend_dataset(sorted((work / "rollouts").glob("*.mcap")), work / "dataset")
-            trained = self._train(f"dagger {name}", POLICIES[name], work / "dataset", work / "policy",
-                                  self.cfg.dagger_epochs, init=str(weights), lr=self.cfg.dagger_lr,
-                                  train_on_failures=True)
-            facts[name] = {"rollouts": rollouts, "train": trained,
-                           "eval": self._evaluate(work / "policy", work / "eval", IN_DOMAIN)}
+            weights, dataset, rounds = self._weights(self.root / "policies" / name), self.root / "dataset", []
+            for round_ in range(1, self.cfg.dagger_rounds + 1):
+                work = dagger_work(self.root, name, round_)
+                rollouts = self._collect(work / "rollouts", IN_DOMAIN, self.cfg.dagger_rollouts, dagger_seed(round_),
+                                         f"dagger:{weights}" + (f"?{expert}" if expert else ""))
+                self._extend_dataset(dataset, sorted((work / "rollouts").glob("*.mcap")), work / "dataset")
+                trained = self._train(f"dagger {name} round {round_}", POLICIES[name], work / "dataset",
+                                      work / "policy", self.cfg.dagger_epochs, init=str(weights),
+                                      lr=self.cfg.dagger_lr, train_on_failures=True)
+                rounds.append({"rollouts": rollouts, "train": trained,
+                               "eval": self._evaluate(work / "policy", work / "eval", IN_DOMAIN)})
+                weights, dataset = self._weights(work / "policy"), work / "dataset"
+            facts[name] = {"rounds": rounds}
         return facts
 
     def stage_results(self) -> dict:
@@ -400,6 +417,16 @@ class Study:
         write_results(self.root, Path(self.cfg.results), self.cfg, wall, _environment(), self.log,
                       state_facts=done)
         return {}
+
+
+def dagger_work(root: Path, name: str, round_: int) -> Path:
+    """Where a DAgger round of a policy lives: the first in dagger/<policy>, later ones in round<r> inside it."""
+    work = root / "dagger" / name
+    return work if round_ == 1 else work / f"round{round_}"
+
+
+def dagger_seed(round_: int) -> int:
+    return DAGGER_SEED + (round_ - 1) * DAGGER_ROUND_SEEDS
 
 
 def action_change_when_zeroed(checkpoint: Path, dataset: Path, zeroed: str, windows: int = 256) -> dict:

@@ -26,13 +26,16 @@ from cdp_train.study import PRESETS, STAGES, Study
 @click.option("--epochs", default=None, type=click.IntRange(min=1), help="Override the preset's training epochs.")
 @click.option("--checkpoint", type=click.Choice(["last", "best"]), default=None,
               help="Evaluate each policy's last epoch or its lowest-validation-loss epoch (default per preset).")
+@click.option("--dagger-rounds", default=None, type=click.IntRange(min=1),
+              help="Override the preset's DAgger rounds; a resumed study keeps the rounds it has finished.")
 def main(preset: str, out: Path | None, results: Path | None, stages: str, seed: int, workers: int | None,
-         epochs: int | None, checkpoint: str | None) -> None:
+         epochs: int | None, checkpoint: str | None, dagger_rounds: int | None) -> None:
     """Run (or resume) the study; a rerun skips the stages that are done."""
     cfg = PRESETS[preset]
     overrides = {"seed": seed, **({"out": str(out)} if out else {}), **({"results": str(results)} if results else {}),
                  **({"workers": workers} if workers else {}), **({"epochs": epochs} if epochs else {}),
-                 **({"checkpoint": checkpoint} if checkpoint else {})}
+                 **({"checkpoint": checkpoint} if checkpoint else {}),
+                 **({"dagger_rounds": dagger_rounds} if dagger_rounds else {})}
     cfg = dataclasses.replace(cfg, **overrides)
     chosen = tuple(s.strip() for s in stages.split(",") if s.strip())
     unknown = [s for s in chosen if s not in STAGES]

@@ -119,6 +119,7 @@ def write_results(root: Path, results: Path, cfg, wall_s: dict, environment: dic
         OUT_OF_DOMAIN,
         PAPER_ACTION_STEPS,
         POLICIES,
+        dagger_work,
     )
 
     results.mkdir(parents=True, exist_ok=True)
@@ -138,9 +139,15 @@ def write_results(root: Path, results: Path, cfg, wall_s: dict, environment: dic
     replanned = [name for name in POLICIES if (root / "replanning" / name).is_dir()]
     for name in replanned:
         runs.load(f"replanning/{name}", root / "replanning" / name)
-    daggered = [name for name in DAGGER_POLICIES if (root / "dagger" / name / "eval").is_dir()]
-    for name in daggered:
-        runs.load(f"dagger/{name}", root / "dagger" / name / "eval")
+    dagger_rounds = {}  # policy -> the run label of each DAgger round evaluated, in order
+    for name in DAGGER_POLICIES:
+        for round_ in range(1, cfg.dagger_rounds + 1):
+            work = dagger_work(root, name, round_)
+            if not (work / "eval").is_dir():
+                break
+            label = str(work.relative_to(root))
+            runs.load(label, work / "eval")
+            dagger_rounds.setdefault(name, []).append(label)
 
     tables: list[tuple[str, Table]] = []
     # Table I (the paper's tab:comparison): overall in-domain.
@@ -202,15 +209,21 @@ def write_results(root: Path, results: Path, cfg, wall_s: dict, environment: dic
         rows = runs.rate_rows([f"{run}/{n}" for n in replanned for run in ("eval", "replanning")], IN_DOMAIN)
         tables.append(("replanning", Table("Success by steps executed per action chunk before re-planning "
                                            f"(the study's {steps}, the paper's {PAPER_ACTION_STEPS})", header, rows)))
-    if daggered:
-        header = ["connector"] + [f"{LABELS[n]}{after}" for n in daggered for after in ("", ", after DAgger")]
-        rows = runs.rate_rows([f"{run}/{n}" for n in daggered for run in ("eval", "dagger")], IN_DOMAIN)
-        rolled = {n: state_facts["dagger"][n]["rollouts"] for n in daggered if n in state_facts.get("dagger", {})}
-        successful = ", ".join(f"{LABELS[n]} {r['successes']}/{r['episodes']}" for n, r in rolled.items())
-        note = (f"One round: {cfg.dagger_rollouts} rollouts per connector of each policy (successful: {successful}), "
-                f"labelled by the scripted expert, then {cfg.dagger_epochs} more epochs on the demos and the "
-                "rollouts, failures included")
-        tables.append(("dagger", Table("Success before and after a round of DAgger", header, rows, note)))
+    if dagger_rounds:
+        header = ["connector"] + [column for n, labels in dagger_rounds.items()
+                                  for column in [LABELS[n], *(f"{LABELS[n]}, DAgger round {r}"
+                                                              for r in range(1, len(labels) + 1))]]
+        rows = runs.rate_rows([label for n, labels in dagger_rounds.items() for label in [f"eval/{n}", *labels]],
+                              IN_DOMAIN)
+        facts = state_facts.get("dagger", {})
+        # A study from before dagger_rounds kept its one round's facts at the top.
+        rolled = {n: [r["rollouts"] for r in facts[n].get("rounds", [facts[n]])] for n in dagger_rounds if n in facts}
+        successful = "; ".join(f"{LABELS[n]} " + ", ".join(f"{r['successes']}/{r['episodes']}" for r in rounds)
+                               for n, rounds in rolled.items())
+        note = (f"Each round: {cfg.dagger_rollouts} rollouts per connector of each policy (successful, by round: "
+                f"{successful}), labelled by the scripted expert, then {cfg.dagger_epochs} more epochs from the "
+                "previous round's weights on the demos and every round's rollouts so far, failures included")
+        tables.append(("dagger", Table("Success before and after each round of DAgger", header, rows, note)))
     # Where and why episodes failed.
     rows = []
     for label, failures in runs.failures.items():
@@ -248,11 +261,14 @@ def write_results(root: Path, results: Path, cfg, wall_s: dict, environment: dic
         summary["replanning"] = {name: {str(steps): _rate(runs.group(f"eval/{name}", IN_DOMAIN)),
                                         str(PAPER_ACTION_STEPS): _rate(runs.group(f"replanning/{name}", IN_DOMAIN))}
                                  for name in replanned}
-    if daggered:
+    if dagger_rounds:
+        def rates(label: str) -> dict:
+            return ({c: _rate(runs.group(label, [c])) for c in IN_DOMAIN}
+                    | {"overall": _rate(runs.group(label, IN_DOMAIN))})
+
         summary["dagger"] = {"rollouts_per_connector": cfg.dagger_rollouts, "epochs": cfg.dagger_epochs,
-                             **{name: {run: {c: _rate(runs.group(f"{run}/{name}", [c])) for c in IN_DOMAIN}
-                                       | {"overall": _rate(runs.group(f"{run}/{name}", IN_DOMAIN))}
-                                       for run in ("eval", "dagger")} for name in daggered}}
+                             **{name: {"eval": rates(f"eval/{name}"), "rounds": [rates(label) for label in labels]}
+                                for name, labels in dagger_rounds.items()}}
     (results / "summary.json").write_text(json.dumps(summary, indent=2))
     (results / "run_info.json").write_text(json.dumps({"environment": environment, "study": asdict(cfg),
                                                        "seeds": _seeds(cfg), "wall_time_s": wall_s}, indent=2))
@@ -262,14 +278,15 @@ def write_results(root: Path, results: Path, cfg, wall_s: dict, environment: dic
 
 
 def _seeds(cfg) -> dict:
-    from cdp_train.study import DAGGER_SEED, EVAL_SEED, FINETUNE_SEED
+    from cdp_train.study import EVAL_SEED, FINETUNE_SEED, dagger_seed
 
     seeds = {"demos": f"{cfg.seed}..{cfg.seed + cfg.demos_per_connector - 1} per connector",
              "evaluation": f"{EVAL_SEED}..{EVAL_SEED + cfg.eval_episodes - 1} per connector",
              "finetune_demos": f"{FINETUNE_SEED}..{FINETUNE_SEED + cfg.finetune_demos - 1}",
              "training": cfg.seed}
     if cfg.dagger_rollouts:
-        seeds["dagger_rollouts"] = f"{DAGGER_SEED}..{DAGGER_SEED + cfg.dagger_rollouts - 1} per connector"
+        seeds["dagger_rollouts"] = [f"{dagger_seed(r)}..{dagger_seed(r) + cfg.dagger_rollouts - 1} per connector"
+                                    for r in range(1, cfg.dagger_rounds + 1)]
     return seeds
 
 

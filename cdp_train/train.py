@@ -191,17 +191,21 @@ def _evaluate(model: DiffusionPolicy, loader, seed: int) -> float | None:
 
 class BatchEta:
     """Seconds left in a run at the pace of the batches this process has trained: a resumed run's
-    earlier batches took no time here, so they do not count."""
+    earlier batches took no time here, so they do not count. After the first batch, the pace is
+    measured from its end, so loading the data and the model does not count either."""
 
     def __init__(self, clock=time.perf_counter) -> None:
         self.clock = clock
-        self.start = clock()
-        self.done_before: int | None = None
+        self.mark = clock()  # construction, then the end of the first batch seen
+        self.done_at_mark: int | None = None
 
     def __call__(self, done: int, total: int) -> float:
-        if self.done_before is None:
-            self.done_before = done - 1
-        return (self.clock() - self.start) / (done - self.done_before) * (total - done)
+        now = self.clock()
+        if self.done_at_mark is None:  # the first batch: all there is to go by, start-up included
+            seconds_left = (now - self.mark) * (total - done)
+            self.mark, self.done_at_mark = now, done
+            return seconds_left
+        return (now - self.mark) / (done - self.done_at_mark) * (total - done)
 
 
 def train(cfg: TrainConfig, progress=None) -> dict:

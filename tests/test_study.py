@@ -67,7 +67,8 @@ def test_quick_study_runs_every_stage_resumes_and_feeds_the_notebook(tmp_path, m
     assert all(r["controller"].endswith("?action_steps=8") for r in replanned)
     # DAgger: the contact-sensing policies drive, the expert labels, and they train on from their best epoch.
     assert set(summary["dagger"]) == {"rollouts_per_connector", "epochs", "vision+force", "vision+force+tactile"}
-    assert set(summary["dagger"]["vision+force"]) == {"eval", "dagger"}
+    assert set(summary["dagger"]["vision+force"]) == {"eval", "rounds"}
+    assert len(summary["dagger"]["vision+force"]["rounds"]) == 1
     for name in ("vision+force", "vision+force+tactile"):
         rolled = json.loads((tmp_path / "study" / "dagger" / name / "rollouts" / "index.json").read_text())["episodes"]
         assert {r["connector"] for r in rolled} == set(IN_DOMAIN)
@@ -111,6 +112,27 @@ def test_quick_study_runs_every_stage_resumes_and_feeds_the_notebook(tmp_path, m
     init = Path(json.loads((tuned / "train_config.json").read_text())["init"])
     before, after = load_file(str(init / "ema.safetensors")), load_file(str(tuned / "checkpoint" / "model.safetensors"))
     assert all(torch.equal(before[k], after[k]) for k in before if k.startswith("obs_encoder.wrist."))
+    # A second DAgger round reruns only the DAgger stage, keeping the first round, and goes on from it.
+    first = {name: (tmp_path / "study" / "dagger" / name / "policy" / "checkpoint" / "model.safetensors").stat()
+             .st_mtime_ns for name in ("vision+force", "vision+force+tactile")}
+    cfg = dataclasses.replace(cfg, finetune_frozen=("obs_encoder.wrist",), dagger_rounds=2)
+    regrown = []
+    Study(cfg, log=regrown.append).run()
+    assert [line for line in regrown if line.endswith("running")] == ["[dagger] running", "[results] running"]
+    for name, mtime in first.items():
+        work = tmp_path / "study" / "dagger" / name
+        assert (work / "policy" / "checkpoint" / "model.safetensors").stat().st_mtime_ns == mtime
+        rolled = json.loads((work / "round2" / "rollouts" / "index.json").read_text())["episodes"]
+        assert {r["seed"] for r in rolled} == {410_000}
+        assert all(r["controller"].startswith(f"dagger:{work / 'policy'}") for r in rolled)
+        round1, round2 = (json.loads((d / "dataset" / "manifest.json").read_text())["episodes"]
+                          for d in (work, work / "round2"))
+        assert round2[:len(round1)] == round1
+        init = json.loads((work / "round2" / "policy" / "train_config.json").read_text())["init"]
+        assert init.startswith(str(work / "policy"))
+    summary = json.loads((results / "summary.json").read_text())
+    assert [len(summary["dagger"][name]["rounds"]) for name in first] == [2, 2]
+    assert "DAgger round 2" in (results / "dagger.csv").read_text().splitlines()[0]
 
     monkeypatch.setenv("CDP_RESULTS", str(results))
     notebook = nbformat.read(NOTEBOOK, as_version=4)

@@ -69,10 +69,11 @@ def test_training_writes_a_run_directory(dataset, tmp_path):
 
 
 def test_eta_of_a_resumed_run_is_paced_by_the_batches_trained_since_the_resume():
-    clock = iter([0.0, 2.0, 4.0])
+    clock = iter([0.0, 10.0, 12.0, 14.0])  # 8 s of start-up before the first batch
     eta = BatchEta(clock=lambda: next(clock))
-    assert eta(1001, 2000) == pytest.approx(2.0 * 999)  # one batch in 2 s; 999 to go
-    assert eta(1002, 2000) == pytest.approx(2.0 * 998)
+    assert eta(1001, 2000) == pytest.approx(10.0 * 999)  # the first batch: start-up counted; 999 to go
+    assert eta(1002, 2000) == pytest.approx(2.0 * 998)  # from then on, 2 s a batch
+    assert eta(1003, 2000) == pytest.approx(2.0 * 997)
 
 
 def test_resume_after_a_kill_gives_the_uninterrupted_result(dataset, tmp_path):
