@@ -196,8 +196,8 @@ PRESETS = {
     # Study v8 (results/upright: V 0.447, V+F 0.867, ContactDP 0.887, 0.200 with tactile zeroed): study v7 with
     # demos (and so DAgger labels) from the demonstrator that stands the plug upright in the socket, as the
     # expert that freed most of v7's jams did. Its first DAgger round lifts V+F to 0.953 and ContactDP to 0.927,
-    # against 0.873 and 0.860 for as many steps on the demos alone; by hand, rounds 2 and 3 gave V+F 0.953, 0.973
-    # and ContactDP 0.947, 0.980.
+    # against 0.873 and 0.860 for as many steps on the demos alone; rounds 2 and 3 give V+F 0.953, 0.973 and
+    # ContactDP 0.947, 0.980.
     "upright": dataclasses.replace(SOFT_GEL, out="runs/study_upright", results="results/upright",
                                    demo_upright_in_socket_m=UPRIGHT_DEMO_IN_SOCKET_M, dagger_expert_overrides=(),
                                    dagger_rounds=3),

@@ -15,7 +15,7 @@ from cdp_train.study import PRESETS, STAGES, Study
 @click.option("--preset", type=click.Choice(sorted(PRESETS)), default="full", show_default=True,
               help="full: the paper's protocol (100 demos per connector, 50 evaluation episodes); soft_gel: the "
                    "same on a softer gel twist, with the tactile pose loss; upright: soft_gel with demos that stand "
-                   "the plug upright in the socket; quick: the same stages, tiny.")
+                   "the plug upright in the socket, and three DAgger rounds; quick: the same stages, tiny.")
 @click.option("--out", type=click.Path(file_okay=False, path_type=Path), default=None,
               help="Working directory for episodes, datasets and policies (default per preset).")
 @click.option("--results", type=click.Path(file_okay=False, path_type=Path), default=None,
