@@ -73,6 +73,11 @@ class _Runs:
         chosen = [m for m in self.metrics[label] if connectors is None or m.connector in connectors]
         return summarize((label,), chosen)
 
+    def rates(self, label: str, connectors: Sequence[str]) -> dict[str, float | None]:
+        """Success rate of a run per connector and over all of them, for summary.json."""
+        return ({c: _rate(self.group(label, [c])) for c in connectors}
+                | {"overall": _rate(self.group(label, connectors))})
+
     def rate_rows(self, labels: Sequence[str], connectors: Sequence[str]) -> list[list[str]]:
         """Success of each run per connector, then over all of them."""
         return [[one or "all in-domain", *[format_rate(self.group(label, [one] if one else connectors))
@@ -245,8 +250,7 @@ def write_results(root: Path, results: Path, cfg, wall_s: dict, environment: dic
     (results / "tables.md").write_text("\n\n".join(markdown) + "\n")
 
     summary = {
-        "in_domain": {name: {**{c: _rate(runs.group(f"eval/{name}", [c])) for c in IN_DOMAIN},
-                             "overall": _rate(runs.group(f"eval/{name}", IN_DOMAIN))} for name in POLICIES},
+        "in_domain": {name: runs.rates(f"eval/{name}", IN_DOMAIN) for name in POLICIES},
         "zero_shot": {c: {"vision": _rate(runs.group("zero_shot/vision", [c])),
                           CONTACTDP: _rate(runs.group(f"zero_shot/{CONTACTDP}", [c]))} for c in OUT_OF_DOMAIN},
         "finetune": {"connector": connector, "demos": cfg.finetune_demos, "before": _rate(before),
@@ -262,12 +266,9 @@ def write_results(root: Path, results: Path, cfg, wall_s: dict, environment: dic
                                         str(PAPER_ACTION_STEPS): _rate(runs.group(f"replanning/{name}", IN_DOMAIN))}
                                  for name in replanned}
     if dagger_rounds:
-        def rates(label: str) -> dict:
-            return ({c: _rate(runs.group(label, [c])) for c in IN_DOMAIN}
-                    | {"overall": _rate(runs.group(label, IN_DOMAIN))})
-
         summary["dagger"] = {"rollouts_per_connector": cfg.dagger_rollouts, "epochs": cfg.dagger_epochs,
-                             **{name: {"eval": rates(f"eval/{name}"), "rounds": [rates(label) for label in labels]}
+                             **{name: {"eval": runs.rates(f"eval/{name}", IN_DOMAIN),
+                                       "rounds": [runs.rates(label, IN_DOMAIN) for label in labels]}
                                 for name, labels in dagger_rounds.items()}}
     (results / "summary.json").write_text(json.dumps(summary, indent=2))
     (results / "run_info.json").write_text(json.dumps({"environment": environment, "study": asdict(cfg),
