@@ -51,7 +51,8 @@ PAPER_ACTION_STEPS = 8
 # of refusing to resume the study.
 STAGE_SETTINGS = {"finetune": ("finetune_demos", "finetune_epochs", "finetune_connector", "finetune_lr",
                                "finetune_replay_demos", "finetune_frozen"),
-                  "dagger": ("dagger_rollouts", "dagger_epochs", "dagger_lr", "dagger_expert_overrides")}
+                  "dagger": ("dagger_rollouts", "dagger_epochs", "dagger_lr", "dagger_expert_overrides"),
+                  **{stage: ("probe_episodes",) for stage in ("force_ablation", "tactile_ablation", "replanning")}}
 # Settings that add or drop rounds of a stage: changing one reruns the stage, keeping its finished rounds.
 STAGE_ROUNDS = {"dagger": "dagger_rounds"}
 
@@ -62,6 +63,9 @@ class StudyConfig:
     results: str = "results"
     demos_per_connector: int = 100
     eval_episodes: int = 50
+    # Episodes per connector of the probes beside the protocol (the input ablations, the re-planning
+    # comparison); None: eval_episodes.
+    probe_episodes: int | None = None
     finetune_demos: int = 10
     epochs: int = 10
     finetune_epochs: int = 10
@@ -106,6 +110,10 @@ class StudyConfig:
             raise ValueError(f"checkpoint must be 'last' or 'best', not {self.checkpoint!r}")
         if self.dagger_rounds < 1:
             raise ValueError(f"dagger_rounds must be at least 1, not {self.dagger_rounds}")
+
+    @property
+    def episodes_per_probe(self) -> int:
+        return self.eval_episodes if self.probe_episodes is None else self.probe_episodes
 
     @property
     def action_steps(self) -> int:
@@ -177,6 +185,15 @@ SOFT_GEL = StudyConfig(out="runs/study_soft_gel", results="results/soft_gel", ep
                        dagger_rollouts=50, dagger_epochs=5, dagger_lr=1e-4,
                        dagger_expert_overrides=(f"upright_in_socket_m={UPRIGHT_IN_SOCKET_M}",))
 
+# Study v8 (results/upright: V 0.447, V+F 0.867, ContactDP 0.887, 0.200 with tactile zeroed): study v7 with
+# demos (and so DAgger labels) from the demonstrator that stands the plug upright in the socket, as the
+# expert that freed most of v7's jams did. Its first DAgger round lifts V+F to 0.953 and ContactDP to 0.927,
+# against 0.873 and 0.860 for as many steps on the demos alone; rounds 2 and 3 give V+F 0.953, 0.973 and
+# ContactDP 0.947, 0.980.
+UPRIGHT = dataclasses.replace(SOFT_GEL, out="runs/study_upright", results="results/upright",
+                              demo_upright_in_socket_m=UPRIGHT_DEMO_IN_SOCKET_M, dagger_expert_overrides=(),
+                              dagger_rounds=3)
+
 PRESETS = {
     # Our demos are ~20 policy steps long (the paper's real ones ~25 s), so the paper's 10 epochs would be
     # under a thousand gradient steps here; 60 epochs (~6000 steps) is the budget every policy gets. The
@@ -193,14 +210,13 @@ PRESETS = {
                         finetune_replay_demos=10, finetune_frozen=("obs_encoder.wrist",),
                         demo_perturbation_std_m=DEMO_PERTURBATION_STD_M, policy_overrides=STUDY_POLICY),
     "soft_gel": SOFT_GEL,
-    # Study v8 (results/upright: V 0.447, V+F 0.867, ContactDP 0.887, 0.200 with tactile zeroed): study v7 with
-    # demos (and so DAgger labels) from the demonstrator that stands the plug upright in the socket, as the
-    # expert that freed most of v7's jams did. Its first DAgger round lifts V+F to 0.953 and ContactDP to 0.927,
-    # against 0.873 and 0.860 for as many steps on the demos alone; rounds 2 and 3 give V+F 0.953, 0.973 and
-    # ContactDP 0.947, 0.980.
-    "upright": dataclasses.replace(SOFT_GEL, out="runs/study_upright", results="results/upright",
-                                   demo_upright_in_socket_m=UPRIGHT_DEMO_IN_SOCKET_M, dagger_expert_overrides=(),
-                                   dagger_rounds=3),
+    "upright": UPRIGHT,
+    # Study v9: study v8 sized for two hours on the 2-core machine (v8 took ~3 h 50 min). A 20-epoch ContactDP
+    # (0.753) reaches 0.920 after one DAgger round, v8's 40 epochs 0.927; V+F 0.827 -> 0.947 (40 epochs: 0.953).
+    # So the base policies train 20 epochs, the three DAgger rounds roll out 30 episodes per connector and train
+    # 3 epochs each, and the probes beside the protocol (input ablations, re-planning) run 20 episodes per connector.
+    "upright_2h": dataclasses.replace(UPRIGHT, out="runs/study_upright_2h", results="results/upright_2h", epochs=20,
+                                      dagger_rollouts=30, dagger_epochs=3, probe_episodes=20),
     # The same stages, tiny: the README's main job and a test run it.
     "quick": StudyConfig(out="runs/study_quick", results="runs/study_quick/results", demos_per_connector=3,
                          eval_episodes=2, finetune_demos=2, epochs=1, finetune_epochs=1, finetune_lr=5e-5,
@@ -369,7 +385,7 @@ class Study:
         name, zeroed = ABLATIONS[stage]
         policy = self._weights(self.root / "policies" / name)
         evaluated = self._collect(self.root / "ablation" / f"{name}_zero_{zeroed}", IN_DOMAIN,
-                                  self.cfg.eval_episodes, EVAL_SEED, f"policy:{policy}?zero={zeroed}")
+                                  self.cfg.episodes_per_probe, EVAL_SEED, f"policy:{policy}?zero={zeroed}")
         return {"eval": evaluated, "action_change": action_change_when_zeroed(policy, self.root / "dataset", zeroed)}
 
     def stage_force_ablation(self) -> dict:
@@ -382,8 +398,8 @@ class Study:
         if self.cfg.action_steps == PAPER_ACTION_STEPS:
             self.log(f"  the study's policies already execute {PAPER_ACTION_STEPS} steps per chunk: nothing to compare")
             return {}
-        return {name: self._collect(self.root / "replanning" / name, IN_DOMAIN, self.cfg.eval_episodes, EVAL_SEED,
-                                    f"policy:{self._weights(self.root / 'policies' / name)}"
+        return {name: self._collect(self.root / "replanning" / name, IN_DOMAIN, self.cfg.episodes_per_probe,
+                                    EVAL_SEED, f"policy:{self._weights(self.root / 'policies' / name)}"
                                     f"?action_steps={PAPER_ACTION_STEPS}") for name in POLICIES}
 
     def stage_dagger(self) -> dict:

@@ -3,20 +3,23 @@ plots (through cdp-report), ``summary.json`` and the record of how it was run.""
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import json
 import math
+import multiprocessing
 from collections import defaultdict
 from collections.abc import Callable, Sequence
+from concurrent.futures import Executor, ProcessPoolExecutor
 from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
 
 from cdp_data import paper_reference
-from cdp_data.mcap_reader import read_episode
-from cdp_data.metrics import GroupMetrics, Sidecar, episode_metrics, summarize
+from cdp_data.metrics import EpisodeMetrics, GroupMetrics, Sidecar, summarize
 from cdp_data.report import (
+    EpisodeRecord,
     ReportOptions,
     RunInput,
     Table,
@@ -49,25 +52,27 @@ def _paper_cells(row: paper_reference.PaperRow) -> list[str]:
 
 
 class _Runs:
-    """Episode metrics of every evaluation run of the study, read once."""
+    """Episode metrics of every evaluation run of the study, read once, in parallel by ``pool`` (decoding an
+    episode's ~12 000 CDR messages takes ~0.3 s, and a study has thousands)."""
 
-    def __init__(self, root: Path):
+    def __init__(self, root: Path, pool: Executor):
         self.root = root
-        self.metrics: dict[str, list] = {}
+        self.pool = pool
+        self.records: dict[str, list[EpisodeRecord]] = {}
+        self.metrics: dict[str, list[EpisodeMetrics]] = {}
         # Failed episodes by (connector, termination, last phase): how deep each one's plug ended (None: unknown).
         self.failures: dict[str, dict[tuple[str, str, str], list[float | None]]] = {}
 
-    def load(self, label: str, run_dir: Path) -> list:
-        episodes, failures = [], defaultdict(list)
-        for path in sorted(run_dir.glob("*.mcap")):
-            episode = read_episode(path)
-            m = episode_metrics(episode, run=label)
-            episodes.append(m)
-            if not m.success:
-                failures[(m.connector, m.termination_reason, _last_phase(episode))].append(_final_depth_mm(episode))
-        self.metrics[label] = episodes
+    def load(self, label: str, run_dir: Path) -> None:
+        records, failures = [], defaultdict(list)
+        for record, failure, depth in self.pool.map(functools.partial(_read_run_episode, label=label),
+                                                    sorted(run_dir.glob("*.mcap")), chunksize=8):
+            records.append(record)
+            if failure is not None:
+                failures[failure].append(depth)
+        self.records[label] = records
+        self.metrics[label] = [r.metrics for r in records]
         self.failures[label] = dict(failures)
-        return episodes
 
     def group(self, label: str, connectors: Sequence[str] | None = None) -> GroupMetrics:
         chosen = [m for m in self.metrics[label] if connectors is None or m.connector in connectors]
@@ -82,6 +87,16 @@ class _Runs:
         """Success of each run per connector, then over all of them."""
         return [[one or "all in-domain", *[format_rate(self.group(label, [one] if one else connectors))
                                            for label in labels]] for one in [*connectors, None]]
+
+
+def _read_run_episode(path: Path, label: str) -> tuple[EpisodeRecord, tuple[str, str, str] | None, float | None]:
+    """An episode's metrics and Fz trace and, if it failed, (connector, termination, last phase) and how deep
+    the plug ended."""
+    episode, record = load_episode(path, label, Sidecar())
+    m = record.metrics
+    if m.success:
+        return record, None, None
+    return record, (m.connector, m.termination_reason, _last_phase(episode)), _final_depth_mm(episode)
 
 
 def _last_phase(episode) -> str:
@@ -129,30 +144,32 @@ def write_results(root: Path, results: Path, cfg, wall_s: dict, environment: dic
 
     results.mkdir(parents=True, exist_ok=True)
     state_facts = state_facts or {}
-    runs = _Runs(root)
-    for name in POLICIES:
-        runs.load(f"eval/{name}", root / "eval" / name)
-    for name in ("vision", CONTACTDP):
-        runs.load(f"zero_shot/{name}", root / "zero_shot" / name)
-    runs.load("finetune", root / "finetune" / "eval")
-    ablations = {}  # stage -> (policy, the input zeroed, run label), for the ablations that were run
-    for stage, (name, zeroed) in ABLATIONS.items():
-        label = f"ablation/{name}_zero_{zeroed}"
-        if (root / label).is_dir():
-            ablations[stage] = (name, zeroed, label)
-            runs.load(label, root / label)
-    replanned = [name for name in POLICIES if (root / "replanning" / name).is_dir()]
-    for name in replanned:
-        runs.load(f"replanning/{name}", root / "replanning" / name)
-    dagger_rounds = {}  # policy -> the run label of each DAgger round evaluated, in order
-    for name in DAGGER_POLICIES:
-        for round_ in range(1, cfg.dagger_rounds + 1):
-            work = dagger_work(root, name, round_)
-            if not (work / "eval").is_dir():
-                break
-            label = str(work.relative_to(root))
-            runs.load(label, work / "eval")
-            dagger_rounds.setdefault(name, []).append(label)
+    # Spawned, not forked: the study process has run torch, whose thread pools a fork would inherit.
+    with ProcessPoolExecutor(max_workers=cfg.workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+        runs = _Runs(root, pool)
+        for name in POLICIES:
+            runs.load(f"eval/{name}", root / "eval" / name)
+        for name in ("vision", CONTACTDP):
+            runs.load(f"zero_shot/{name}", root / "zero_shot" / name)
+        runs.load("finetune", root / "finetune" / "eval")
+        ablations = {}  # stage -> (policy, the input zeroed, run label), for the ablations that were run
+        for stage, (name, zeroed) in ABLATIONS.items():
+            label = f"ablation/{name}_zero_{zeroed}"
+            if (root / label).is_dir():
+                ablations[stage] = (name, zeroed, label)
+                runs.load(label, root / label)
+        replanned = [name for name in POLICIES if (root / "replanning" / name).is_dir()]
+        for name in replanned:
+            runs.load(f"replanning/{name}", root / "replanning" / name)
+        dagger_rounds = {}  # policy -> the run label of each DAgger round evaluated, in order
+        for name in DAGGER_POLICIES:
+            for round_ in range(1, cfg.dagger_rounds + 1):
+                work = dagger_work(root, name, round_)
+                if not (work / "eval").is_dir():
+                    break
+                label = str(work.relative_to(root))
+                runs.load(label, work / "eval")
+                dagger_rounds.setdefault(name, []).append(label)
 
     tables: list[tuple[str, Table]] = []
     # Table I (the paper's tab:comparison): overall in-domain.
@@ -273,7 +290,7 @@ def write_results(root: Path, results: Path, cfg, wall_s: dict, environment: dic
     (results / "summary.json").write_text(json.dumps(summary, indent=2))
     (results / "run_info.json").write_text(json.dumps({"environment": environment, "study": asdict(cfg),
                                                        "seeds": _seeds(cfg), "wall_time_s": wall_s}, indent=2))
-    _plots(root, results / "report", log)
+    _plots(runs, results / "report", log)
     log(f"results: {results / 'tables.md'}")
     return summary
 
@@ -302,18 +319,14 @@ def _csv(table: Table) -> str:
     return buf.getvalue()
 
 
-def _plots(root: Path, out: Path, log) -> None:
+def _plots(runs: _Runs, out: Path, log) -> None:
     """cdp-report's comparison of the in-domain runs (success per connector, Fz traces, peaks)."""
     from cdp_train.study import POLICIES
 
-    inputs = [RunInput(LABELS[name], root / "eval" / name) for name in POLICIES]
-    records, left_out = [], []
-    for run in inputs:
-        files, left = find_episodes(run)
-        left_out += left
-        for path in files:
-            _, record = load_episode(path, run.label, Sidecar())
-            records.append(record)
+    inputs = [RunInput(LABELS[name], runs.root / "eval" / name) for name in POLICIES]
+    left_out = [left for run in inputs for left in find_episodes(run)[1]]
+    records = [dataclasses.replace(r, metrics=dataclasses.replace(r.metrics, run=LABELS[name]))
+               for name in POLICIES for r in runs.records[f"eval/{name}"]]
     options = ReportOptions(group_by=("connector", "run"), compare=True, paper_reference=True)
     write_report(build_content(inputs, records, left_out, options), out)
     log(f"plots: {out / 'report.html'}")
