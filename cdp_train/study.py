@@ -211,10 +211,10 @@ PRESETS = {
                         demo_perturbation_std_m=DEMO_PERTURBATION_STD_M, policy_overrides=STUDY_POLICY),
     "soft_gel": SOFT_GEL,
     "upright": UPRIGHT,
-    # Study v9: study v8 sized for two hours on the 2-core machine (v8 took ~3 h 50 min). A 20-epoch ContactDP
-    # (0.753) reaches 0.920 after one DAgger round, v8's 40 epochs 0.927; V+F 0.827 -> 0.947 (40 epochs: 0.953).
-    # So the base policies train 20 epochs, the three DAgger rounds roll out 30 episodes per connector and train
-    # 3 epochs each, and the probes beside the protocol (input ablations, re-planning) run 20 episodes per connector.
+    # Study v9 (results/upright_2h): study v8 sized for two hours on the 2-core machine (v8 took ~3 h 50 min).
+    # The base policies train 20 epochs, the three DAgger rounds roll out 30 episodes per connector and train
+    # 3 epochs each, and the probes beside the protocol (input ablations, re-planning) run 20 episodes per
+    # connector. 1 h 45 min; V 0.300, V+F 0.827, ContactDP 0.753, after three rounds V+F 0.940, ContactDP 0.933.
     "upright_2h": dataclasses.replace(UPRIGHT, out="runs/study_upright_2h", results="results/upright_2h", epochs=20,
                                       dagger_rollouts=30, dagger_epochs=3, probe_episodes=20),
     # The same stages, tiny: the README's main job and a test run it.

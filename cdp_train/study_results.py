@@ -3,7 +3,6 @@ plots (through cdp-report), ``summary.json`` and the record of how it was run.""
 
 from __future__ import annotations
 
-import dataclasses
 import functools
 import json
 import math
@@ -11,7 +10,7 @@ import multiprocessing
 from collections import defaultdict
 from collections.abc import Callable, Sequence
 from concurrent.futures import Executor, ProcessPoolExecutor
-from dataclasses import asdict
+from dataclasses import asdict, replace
 from pathlib import Path
 
 import numpy as np
@@ -300,6 +299,7 @@ def _seeds(cfg) -> dict:
 
     seeds = {"demos": f"{cfg.seed}..{cfg.seed + cfg.demos_per_connector - 1} per connector",
              "evaluation": f"{EVAL_SEED}..{EVAL_SEED + cfg.eval_episodes - 1} per connector",
+             "probes": f"{EVAL_SEED}..{EVAL_SEED + cfg.episodes_per_probe - 1} per connector",
              "finetune_demos": f"{FINETUNE_SEED}..{FINETUNE_SEED + cfg.finetune_demos - 1}",
              "training": cfg.seed}
     if cfg.dagger_rollouts:
@@ -325,7 +325,7 @@ def _plots(runs: _Runs, out: Path, log) -> None:
 
     inputs = [RunInput(LABELS[name], runs.root / "eval" / name) for name in POLICIES]
     left_out = [left for run in inputs for left in find_episodes(run)[1]]
-    records = [dataclasses.replace(r, metrics=dataclasses.replace(r.metrics, run=LABELS[name]))
+    records = [replace(r, metrics=replace(r.metrics, run=LABELS[name]))
                for name in POLICIES for r in runs.records[f"eval/{name}"]]
     options = ReportOptions(group_by=("connector", "run"), compare=True, paper_reference=True)
     write_report(build_content(inputs, records, left_out, options), out)

@@ -112,13 +112,16 @@ def test_quick_study_runs_every_stage_resumes_and_feeds_the_notebook(tmp_path, m
     init = Path(json.loads((tuned / "train_config.json").read_text())["init"])
     before, after = load_file(str(init / "ema.safetensors")), load_file(str(tuned / "checkpoint" / "model.safetensors"))
     assert all(torch.equal(before[k], after[k]) for k in before if k.startswith("obs_encoder.wrist."))
-    # A second DAgger round reruns only the DAgger stage, keeping the first round, and goes on from it.
+    # A second DAgger round reruns only the DAgger stage, keeping the first round, and goes on from it; the
+    # probes' episode count reruns the probes alone.
     first = {name: (tmp_path / "study" / "dagger" / name / "policy" / "checkpoint" / "model.safetensors").stat()
              .st_mtime_ns for name in ("vision+force", "vision+force+tactile")}
-    cfg = dataclasses.replace(cfg, finetune_frozen=("obs_encoder.wrist",), dagger_rounds=2)
+    cfg = dataclasses.replace(cfg, finetune_frozen=("obs_encoder.wrist",), dagger_rounds=2, probe_episodes=1)
     regrown = []
     Study(cfg, log=regrown.append).run()
-    assert [line for line in regrown if line.endswith("running")] == ["[dagger] running", "[results] running"]
+    assert [line for line in regrown if line.endswith("running")] == [
+        "[force_ablation] running", "[tactile_ablation] running", "[replanning] running", "[dagger] running",
+        "[results] running"]
     for name, mtime in first.items():
         work = tmp_path / "study" / "dagger" / name
         assert (work / "policy" / "checkpoint" / "model.safetensors").stat().st_mtime_ns == mtime
