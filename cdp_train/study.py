@@ -47,8 +47,8 @@ STAGES = ("demos", "dataset", "train", "eval", "zero_shot", "finetune", "force_a
 # Input ablations: stage -> (policy, the input zeroed at test time).
 ABLATIONS = {"force_ablation": ("vision+force", "force"), "tactile_ablation": (CONTACTDP, "tactile")}
 PAPER_ACTION_STEPS = 8
-# Settings only one stage reads: changing one reruns that stage from scratch (its directory replaced) instead
-# of refusing to resume the study.
+# Settings that only some stages read: changing one reruns those stages from scratch (their directories
+# replaced) instead of refusing to resume the study.
 STAGE_SETTINGS = {"finetune": ("finetune_demos", "finetune_epochs", "finetune_connector", "finetune_lr",
                                "finetune_replay_demos", "finetune_frozen"),
                   "dagger": ("dagger_rollouts", "dagger_epochs", "dagger_lr", "dagger_expert_overrides"),
