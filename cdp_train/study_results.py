@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from cdp_data import paper_reference
-from cdp_data.metrics import EpisodeMetrics, GroupMetrics, Sidecar, summarize
+from cdp_data.metrics import GroupMetrics, Sidecar, summarize
 from cdp_data.report import (
     EpisodeRecord,
     ReportOptions,
@@ -51,14 +51,13 @@ def _paper_cells(row: paper_reference.PaperRow) -> list[str]:
 
 
 class _Runs:
-    """Episode metrics of every evaluation run of the study, read once, in parallel by ``pool`` (decoding an
-    episode's ~12 000 CDR messages takes ~0.3 s, and a study has thousands)."""
+    """Episode records (metrics, Fz trace) of every evaluation run of the study, read once, in parallel by
+    ``pool`` (decoding an episode's ~12 000 CDR messages takes ~0.3 s, and a study has thousands)."""
 
     def __init__(self, root: Path, pool: Executor):
         self.root = root
         self.pool = pool
         self.records: dict[str, list[EpisodeRecord]] = {}
-        self.metrics: dict[str, list[EpisodeMetrics]] = {}
         # Failed episodes by (connector, termination, last phase): how deep each one's plug ended (None: unknown).
         self.failures: dict[str, dict[tuple[str, str, str], list[float | None]]] = {}
 
@@ -70,11 +69,10 @@ class _Runs:
             if failure is not None:
                 failures[failure].append(depth)
         self.records[label] = records
-        self.metrics[label] = [r.metrics for r in records]
         self.failures[label] = dict(failures)
 
     def group(self, label: str, connectors: Sequence[str] | None = None) -> GroupMetrics:
-        chosen = [m for m in self.metrics[label] if connectors is None or m.connector in connectors]
+        chosen = [r.metrics for r in self.records[label] if connectors is None or r.metrics.connector in connectors]
         return summarize((label,), chosen)
 
     def rates(self, label: str, connectors: Sequence[str]) -> dict[str, float | None]:
