@@ -242,6 +242,9 @@ def write_results(root: Path, results: Path, cfg, wall_s: dict, environment: dic
         note = (f"Each round: {cfg.dagger_rollouts} rollouts per connector of each policy (successful, by round: "
                 f"{successful}), labelled by the scripted expert, then {cfg.dagger_epochs} more epochs from the "
                 "previous round's weights on the demos and every round's rollouts so far, failures included")
+        if cfg.dagger_interim_eval_episodes and cfg.dagger_rounds > 1:
+            note += (f"; the rounds before the last are evaluated on {cfg.dagger_interim_eval_episodes} episodes "
+                     f"per connector, the last on {cfg.eval_episodes}")
         tables.append(("dagger", Table("Success before and after each round of DAgger", header, rows, note)))
     # Where and why episodes failed.
     rows = []

@@ -112,11 +112,13 @@ def test_quick_study_runs_every_stage_resumes_and_feeds_the_notebook(tmp_path, m
     init = Path(json.loads((tuned / "train_config.json").read_text())["init"])
     before, after = load_file(str(init / "ema.safetensors")), load_file(str(tuned / "checkpoint" / "model.safetensors"))
     assert all(torch.equal(before[k], after[k]) for k in before if k.startswith("obs_encoder.wrist."))
-    # A second DAgger round reruns only the DAgger stage, keeping the first round, and goes on from it; the
-    # probes' episode count reruns the probes alone.
+    # More DAgger rounds rerun only the DAgger stage, keeping the first round, and go on from it; the rounds
+    # before the last are evaluated on the interim episodes (here more than the last's); the probes' episode
+    # count reruns the probes alone.
     first = {name: (tmp_path / "study" / "dagger" / name / "policy" / "checkpoint" / "model.safetensors").stat()
              .st_mtime_ns for name in ("vision+force", "vision+force+tactile")}
-    cfg = dataclasses.replace(cfg, finetune_frozen=("obs_encoder.wrist",), dagger_rounds=2, probe_episodes=1)
+    cfg = dataclasses.replace(cfg, finetune_frozen=("obs_encoder.wrist",), dagger_rounds=3,
+                              dagger_interim_eval_episodes=2, probe_episodes=1)
     regrown = []
     Study(cfg, log=regrown.append).run()
     assert [line for line in regrown if line.endswith("running")] == [
@@ -133,9 +135,12 @@ def test_quick_study_runs_every_stage_resumes_and_feeds_the_notebook(tmp_path, m
         assert round2[:len(round1)] == round1
         init = json.loads((work / "round2" / "policy" / "train_config.json").read_text())["init"]
         assert init.startswith(str(work / "policy"))
+        evaluated = [len(json.loads((d / "eval" / "index.json").read_text())["episodes"])
+                     for d in (work, work / "round2", work / "round3")]
+        assert evaluated == [6, 6, 3]  # round 1 kept its episode per connector and gained one
     summary = json.loads((results / "summary.json").read_text())
-    assert [len(summary["dagger"][name]["rounds"]) for name in first] == [2, 2]
-    assert "DAgger round 2" in (results / "dagger.csv").read_text().splitlines()[0]
+    assert [len(summary["dagger"][name]["rounds"]) for name in first] == [3, 3]
+    assert "DAgger round 3" in (results / "dagger.csv").read_text().splitlines()[0]
 
     monkeypatch.setenv("CDP_RESULTS", str(results))
     notebook = nbformat.read(NOTEBOOK, as_version=4)
