@@ -13,6 +13,7 @@ import json
 import os
 from collections.abc import Callable, Iterator
 from concurrent.futures import ProcessPoolExecutor, as_completed
+from contextlib import contextmanager
 from dataclasses import dataclass
 from multiprocessing import get_context
 from pathlib import Path
@@ -151,6 +152,22 @@ def pending_jobs(jobs: list[Job], out: Path, index: RunIndex, cfg: SimConfig) ->
     return todo, stale
 
 
+@contextmanager
+def _one_torch_thread() -> Iterator[None]:
+    """Processes started inside run torch on one thread (they read these variables when they start): episode
+    workers share the cores, and a policy rollout in each on every core's threads ran ~8 times slower."""
+    saved = {k: os.environ.get(k) for k in ("OMP_NUM_THREADS", "MKL_NUM_THREADS")}
+    os.environ.update({k: "1" for k in saved})
+    try:
+        yield
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
+
 def run_jobs(jobs: list[Job], out: Path, cfg: SimConfig, workers: int,
              on_done: Callable[[dict], None]) -> Iterator[dict]:
     """Record ``jobs``, in ``workers`` processes when more than one; yields rows as episodes finish."""
@@ -162,7 +179,8 @@ def run_jobs(jobs: list[Job], out: Path, cfg: SimConfig, workers: int,
         return
     # Spawned, not forked: each worker makes its own EGL context.
     with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
-        futures = [pool.submit(record_episode, job, out, cfg) for job in jobs]
+        with _one_torch_thread():  # the workers start during the submits
+            futures = [pool.submit(record_episode, job, out, cfg) for job in jobs]
         for future in as_completed(futures):
             row = future.result()
             on_done(row)

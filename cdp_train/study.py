@@ -24,7 +24,6 @@ import shutil
 import sys
 import time
 from collections.abc import Callable
-from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -300,11 +299,10 @@ class Study:
         index = RunIndex(out)
         todo, _ = pending_jobs(plan_jobs(list(connectors), episodes, seed, controller), out, index, self.sim)
         start = time.perf_counter()
-        with _one_thread_per_worker(self.cfg.workers):
-            for n, _row in enumerate(run_jobs(todo, out, self.sim, self.cfg.workers, index.add), 1):
-                if n % 10 == 0 or n == len(todo):
-                    eta = (time.perf_counter() - start) / n * (len(todo) - n)
-                    self.log(f"  {out.relative_to(self.root)}: {n}/{len(todo)} episodes, ETA {eta:.0f} s")
+        for n, _row in enumerate(run_jobs(todo, out, self.sim, self.cfg.workers, index.add), 1):
+            if n % 10 == 0 or n == len(todo):
+                eta = (time.perf_counter() - start) / n * (len(todo) - n)
+                self.log(f"  {out.relative_to(self.root)}: {n}/{len(todo)} episodes, ETA {eta:.0f} s")
         rows = list(index.rows.values())
         return {"episodes": len(rows), "successes": sum(r["success"] for r in rows)}
 
@@ -493,23 +491,6 @@ def action_change_when_zeroed(checkpoint: Path, dataset: Path, zeroed: str, wind
 
 def _jsonable(cfg: StudyConfig) -> dict:
     return json.loads(json.dumps(dataclasses.asdict(cfg)))
-
-
-@contextmanager
-def _one_thread_per_worker(workers: int):
-    """Episode workers are spawned processes: with several of them, each runs torch on one thread
-    (they read the variables when they start), so policy rollouts don't oversubscribe the cores."""
-    saved = {k: os.environ.get(k) for k in ("OMP_NUM_THREADS", "MKL_NUM_THREADS")}
-    if workers > 1:
-        os.environ.update({k: "1" for k in saved})
-    try:
-        yield
-    finally:
-        for k, v in saved.items():
-            if v is None:
-                os.environ.pop(k, None)
-            else:
-                os.environ[k] = v
 
 
 def _environment() -> dict:

@@ -272,6 +272,18 @@ def test_parallel_workers_record_the_same_files_as_one_process(tmp_path):
     assert len(serial) == 3 and serial == parallel  # same seed, same episode, bit for bit
 
 
+def test_episode_workers_start_on_one_torch_thread_and_the_caller_keeps_its_settings(monkeypatch):
+    from cdp_data.collect import _one_torch_thread
+
+    monkeypatch.setenv("OMP_NUM_THREADS", "4")
+    monkeypatch.delenv("MKL_NUM_THREADS", raising=False)
+    with _one_torch_thread():
+        child = subprocess.run([sys.executable, "-c", "import os; print(os.environ['OMP_NUM_THREADS'], "
+                                "os.environ['MKL_NUM_THREADS'])"], capture_output=True, text=True, check=True)
+    assert child.stdout.split() == ["1", "1"]
+    assert os.environ["OMP_NUM_THREADS"] == "4" and "MKL_NUM_THREADS" not in os.environ
+
+
 def test_collector_refuses_to_resume_a_run_with_another_controller_or_simulator(tmp_path):
     from click.testing import CliRunner
 
