@@ -224,7 +224,8 @@ PRESETS = {
     # Study v10 (results/upright_4rounds): study v9 with a fourth DAgger round (ContactDP 0.933 -> 0.960 in v9's
     # side run, 18.7 min), paid for by evaluating the rounds before the last and the probes on 10 episodes per
     # connector. The fine-tune runs at 1e-4: on v9's base ContactDP, Molex 45/50 at 5e-5 (15 or 30 epochs),
-    # 46/50 at 1e-4, picked on the evaluation seeds themselves, so one episode within the noise.
+    # 46/50 at 1e-4, picked on the evaluation seeds themselves, so one episode within the noise. 1 h 51 min;
+    # after four rounds V+F 0.933, ContactDP 0.960 (TE 6 / 15 / 4-pos: 50 / 43 / 47 and 50 / 45 / 49).
     "upright_4rounds": dataclasses.replace(UPRIGHT_2H, out="runs/study_upright_4rounds",
                                            results="results/upright_4rounds", dagger_rounds=4, probe_episodes=10,
                                            dagger_interim_eval_episodes=10, finetune_lr=1e-4),
