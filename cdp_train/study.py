@@ -118,6 +118,11 @@ class StudyConfig:
     def episodes_per_probe(self) -> int:
         return self.eval_episodes if self.probe_episodes is None else self.probe_episodes
 
+    def dagger_eval_episodes(self, round_: int) -> int:
+        """Episodes per connector evaluating DAgger round ``round_`` (1-based)."""
+        interim = round_ < self.dagger_rounds and self.dagger_interim_eval_episodes is not None
+        return self.dagger_interim_eval_episodes if interim else self.eval_episodes
+
     @property
     def action_steps(self) -> int:
         """Steps the study's policies execute of each chunk before re-planning."""
@@ -368,9 +373,11 @@ class Study:
             self.log(f"  {run}: no validation split, so no best checkpoint; using the last epoch's")
         return run / "checkpoint"
 
-    def _evaluate(self, run: Path, out: Path, connectors, episodes: int | None = None) -> dict:
+    def _evaluate(self, run: Path, out: Path, connectors, episodes: int | None = None, options: str = "") -> dict:
+        """Closed-loop episodes of a training run's policy on the evaluation seeds (``options``: the policy
+        controller's, e.g. "zero=force")."""
         return self._collect(out, connectors, episodes or self.cfg.eval_episodes, EVAL_SEED,
-                             f"policy:{self._weights(run)}")
+                             f"policy:{self._weights(run)}" + (f"?{options}" if options else ""))
 
     def stage_eval(self) -> dict:
         return {name: self._evaluate(self.root / "policies" / name, self.root / "eval" / name, IN_DOMAIN)
@@ -396,10 +403,11 @@ class Study:
 
     def _input_ablation(self, stage: str) -> dict:
         name, zeroed = ABLATIONS[stage]
-        policy = self._weights(self.root / "policies" / name)
-        evaluated = self._collect(self.root / "ablation" / f"{name}_zero_{zeroed}", IN_DOMAIN,
-                                  self.cfg.episodes_per_probe, EVAL_SEED, f"policy:{policy}?zero={zeroed}")
-        return {"eval": evaluated, "action_change": action_change_when_zeroed(policy, self.root / "dataset", zeroed)}
+        run = self.root / "policies" / name
+        evaluated = self._evaluate(run, self.root / "ablation" / f"{name}_zero_{zeroed}", IN_DOMAIN,
+                                   self.cfg.episodes_per_probe, f"zero={zeroed}")
+        return {"eval": evaluated,
+                "action_change": action_change_when_zeroed(self._weights(run), self.root / "dataset", zeroed)}
 
     def stage_force_ablation(self) -> dict:
         return self._input_ablation("force_ablation")
@@ -411,9 +419,9 @@ class Study:
         if self.cfg.action_steps == PAPER_ACTION_STEPS:
             self.log(f"  the study's policies already execute {PAPER_ACTION_STEPS} steps per chunk: nothing to compare")
             return {}
-        return {name: self._collect(self.root / "replanning" / name, IN_DOMAIN, self.cfg.episodes_per_probe,
-                                    EVAL_SEED, f"policy:{self._weights(self.root / 'policies' / name)}"
-                                    f"?action_steps={PAPER_ACTION_STEPS}") for name in POLICIES}
+        return {name: self._evaluate(self.root / "policies" / name, self.root / "replanning" / name, IN_DOMAIN,
+                                     self.cfg.episodes_per_probe, f"action_steps={PAPER_ACTION_STEPS}")
+                for name in POLICIES}
 
     def stage_dagger(self) -> dict:
         if not self.cfg.dagger_rollouts:
@@ -432,9 +440,8 @@ class Study:
                 trained = self._train(f"dagger {name} round {round_}", POLICIES[name], work / "dataset",
                                       work / "policy", self.cfg.dagger_epochs, init=str(weights),
                                       lr=self.cfg.dagger_lr, train_on_failures=True)
-                interim = round_ < self.cfg.dagger_rounds
                 evaluated = self._evaluate(work / "policy", work / "eval", IN_DOMAIN,
-                                           self.cfg.dagger_interim_eval_episodes if interim else None)
+                                           self.cfg.dagger_eval_episodes(round_))
                 rounds.append({"rollouts": rollouts, "train": trained, "eval": evaluated})
                 weights, dataset = self._weights(work / "policy"), work / "dataset"
             facts[name] = {"rounds": rounds}
