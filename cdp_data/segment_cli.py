@@ -12,7 +12,7 @@ import click
 from cdp_data.errors import EpisodeFileError, TopicMapError
 from cdp_data.mcap_reader import read_episode
 from cdp_data.segment import SegmentConfig, UnsegmentableEpisode, check_against_demonstrator, segment_episode
-from cdp_data.shards import TACTILE, WRIST, ShardWriter
+from cdp_data.shards import TACTILE, WRIST, DatasetError, IncompatibleEpisode, ShardWriter
 from cdp_data.topics import DEFAULT_TOPIC_MAP, load_topic_map
 from cdp_sim.errors import ConfigError
 from cdp_sim.tomlconfig import dataclass_from_dict, read_toml
@@ -25,9 +25,9 @@ def episode_files(inputs: tuple[Path, ...]) -> list[Path]:
     return files
 
 
-def _fail(message: str) -> None:
+def _fail(message: str, code: int = 2) -> None:
     click.echo(f"cdp-segment: error: {message}", err=True)
-    sys.exit(2)
+    sys.exit(code)
 
 
 @click.command()
@@ -42,9 +42,14 @@ def _fail(message: str) -> None:
 @click.option("--no-tactile", is_flag=True, help="Leave the tactile images out (recordings without tactile pads).")
 @click.option("--format", "fmt", type=click.Choice(["parquet", "lerobot"]), default="parquet", show_default=True,
               help="Our shards (for cdp-train), or a LeRobot v3 dataset.")
+@click.option("--replace", is_flag=True,
+              help="With --format lerobot: rebuild the LeRobot dataset in --out from RUNS instead of adding to it.")
 def main(runs: tuple[Path, ...], out: Path, topic_map: Path | None, rate_hz: float, config_path: Path | None,
-         check: bool, no_tactile: bool, fmt: str) -> None:
-    """Segment episode files (RUNS: run directories or .mcap files) and add them to a dataset."""
+         check: bool, no_tactile: bool, fmt: str, replace: bool) -> None:
+    """Segment episode files (RUNS: run directories or .mcap files) and add them to a dataset.
+
+    A dataset is only ever added to; a non-empty --out that is not a dataset made by cdp-segment is refused.
+    Exits 1 when no episode could be used."""
     try:
         mapping = load_topic_map(topic_map) if topic_map else DEFAULT_TOPIC_MAP
         cfg = dataclass_from_dict(SegmentConfig, read_toml(config_path), str(config_path)) if config_path \
@@ -55,21 +60,30 @@ def main(runs: tuple[Path, ...], out: Path, topic_map: Path | None, rate_hz: flo
     files = episode_files(runs)
     if not files:
         _fail(f"no .mcap episode files in {', '.join(map(str, runs))}")
-    if fmt == "lerobot":
-        from cdp_data.lerobot_export import LeRobotWriter
+    if replace and fmt != "lerobot":
+        _fail("--replace applies to --format lerobot only (shards are only ever added to)")
+    try:
+        if fmt == "lerobot":
+            from cdp_data.lerobot_export import LeRobotWriter
 
-        writer = LeRobotWriter(out, rate_hz, image_features)
-    else:
-        try:
+            writer = LeRobotWriter(out, rate_hz, image_features, replace=replace)
+        else:
             writer = ShardWriter(out, rate_hz, image_features)
-        except ValueError as err:
-            _fail(str(err))
-    summary = segment_into(writer, files, mapping, rate_hz, cfg, check, progress=True)
-    click.echo(f"{summary.added} episodes added ({sum(summary.phase_rows.values())} rows at {rate_hz:g} Hz) -> {out}"
-               + (f"; {summary.already} already in the dataset" if summary.already else ""))
-    click.echo("phases: " + (", ".join(f"{p} {n}" for p, n in summary.phase_rows.most_common()) or "none"))
+        summary = segment_into(writer, files, mapping, rate_hz, cfg, check, progress=True)
+    except (DatasetError, OSError) as err:
+        _fail(str(err))
+    if summary.added:
+        click.echo(f"{summary.added} episodes added ({sum(summary.phase_rows.values())} rows at {rate_hz:g} Hz) "
+                   f"-> {out}" + (f"; {summary.already} already in the dataset" if summary.already else ""))
+        click.echo("phases: " + ", ".join(f"{p} {n}" for p, n in summary.phase_rows.most_common()))
+    elif summary.already:
+        click.echo(f"0 episodes added to {out}; {summary.already} already in the dataset")
+    for name, note in summary.notes:
+        click.echo(f"added {name}: {note}")
     for name, reason in summary.skipped:
         click.echo(f"skipped {name}: {reason}")
+    if not summary.added and not summary.already:
+        _fail(f"no episode added to {out}: none of the {len(files)} episode files could be used", code=1)
     if check:
         _print_check(summary.checks)
 
@@ -78,6 +92,7 @@ def main(runs: tuple[Path, ...], out: Path, topic_map: Path | None, rate_hz: flo
 class SegmentSummary:
     added: int = 0
     already: int = 0
+    notes: list[tuple[str, str]] = field(default_factory=list)  # (file, what the reader recovered) of added ones
     skipped: list[tuple[str, str]] = field(default_factory=list)
     checks: list = field(default_factory=list)
     phase_rows: Counter = field(default_factory=Counter)
@@ -100,17 +115,17 @@ def segment_into(writer, files: list[Path], mapping=DEFAULT_TOPIC_MAP, rate_hz: 
                 if missing:
                     raise UnsegmentableEpisode(f"missing topic {mapping.topic(missing[0])} ({missing[0]})")
                 seg = segment_episode(episode, rate_hz, cfg)
+                writer.add(episode, seg, source)
             except EpisodeFileError as err:
                 summary.skipped.append((path.name, err.problem))
                 continue
-            except UnsegmentableEpisode as err:
+            except (UnsegmentableEpisode, IncompatibleEpisode) as err:
                 summary.skipped.append((path.name, str(err)))
                 continue
             if episode.recovery:
-                summary.skipped.append((path.name, f"{episode.recovery} (kept the recovered part)"))
+                summary.notes.append((path.name, episode.recovery))
             if check and (result := check_against_demonstrator(episode, seg)):
                 summary.checks.append(result)
-            writer.add(episode, seg, source)
             summary.added += 1
             summary.phase_rows.update(seg.phases)
     writer.commit()

@@ -2,17 +2,19 @@
 
 Layout of a dataset directory::
 
-    manifest.json              schema version, rate, features, normalization stats, episode table
-    data/shard-00000.parquet   one file per `cdp-segment` run that added episodes; a row group per episode
-    labels/<episode>.parquet   per-episode phase labels (a sidecar: the raw MCAP is never rewritten)
+    manifest.json                  schema version, rate, features, normalization stats, episode table
+    data/shard-00000.parquet       one file per `cdp-segment` run that added episodes; a row group per episode
+    labels/episode-000000.parquet  an episode's phase labels, named by its episode index (a sidecar: the raw
+                                   MCAP is never rewritten); datasets made before keep ``labels/<stem>.parquet``
 
 Columns follow LeRobot's naming. Images are stored encoded: the wrist camera as the JPEG recorded
 in the episode (not re-encoded), tactile pads as PNG (lossless, because the policy subtracts the
 first frame). Vectors are fixed-size lists of float32. ``privileged.plug_in_hand`` is the simulator's
 ground truth of where the plug tip sits in the gripper (a training target, never a policy input);
 it is NaN for episodes that do not record it, such as real robots' bags. Adding episodes writes new
-files only; the manifest is replaced atomically last, so an interrupted run leaves the previous
-dataset valid.
+files only, never one the manifest lists; the manifest is replaced atomically last, so an interrupted
+run leaves the previous dataset as it was. An episode whose images differ in size from the
+dataset's is refused (``IncompatibleEpisode``), and so is a directory that is not a dataset.
 """
 
 from __future__ import annotations
@@ -39,6 +41,19 @@ PLUG_IN_HAND = "privileged.plug_in_hand"
 IMAGE_SOURCES = {WRIST: ("wrist_image", "jpeg"), TACTILE[0]: ("tactile_left_image", "png"),
                  TACTILE[1]: ("tactile_right_image", "png")}
 ROW_GROUP_ROWS = 256
+
+
+class DatasetError(ValueError):
+    """A dataset directory cannot be written as asked; ``str`` is "<path>: <problem>"."""
+
+    def __init__(self, path: str | Path, problem: str):
+        self.path = str(path)
+        self.problem = problem
+        super().__init__(f"{path}: {problem}")
+
+
+class IncompatibleEpisode(ValueError):
+    """The episode does not fit the dataset it is added to; ``str`` is the one-line reason."""
 
 
 def vector_features(plug_in_hand: bool) -> dict[str, int]:
@@ -158,6 +173,46 @@ def load_manifest(root: Path) -> dict | None:
     return json.loads(path.read_text()) if path.is_file() else None
 
 
+def image_shape(episode: Episode, feature: str) -> list[int]:
+    """The (height, width, channels) an image feature of ``episode`` has in a dataset (always colour)."""
+    width, height = episode.images[IMAGE_SOURCES[feature][0]].sizes[0]
+    return [height, width, 3]
+
+
+def shape_mismatch(episode: Episode, shapes: dict[str, list[int]]) -> str | None:
+    """Why ``episode``'s images do not fit a dataset whose image features have ``shapes``, or None."""
+    for feature, expected in shapes.items():
+        shape = image_shape(episode, feature)
+        if shape != list(expected):
+            return (f"{feature} is {'x'.join(map(str, shape))} (height x width x channels), "
+                    f"the dataset's is {'x'.join(map(str, expected))}")
+    return None
+
+
+def _read_manifest(root: Path) -> dict | None:
+    try:
+        manifest = load_manifest(root)
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
+        raise DatasetError(root / MANIFEST, f"unreadable ({err})") from None
+    if manifest is not None and not (isinstance(manifest, dict) and {"schema_version", "rate_hz", "features",
+                                                                     "stats", "episodes", "shards"} <= manifest.keys()):
+        raise DatasetError(root / MANIFEST, "not a cdp-segment manifest (missing its tables)")
+    return manifest
+
+
+def _holds_only_an_interrupted_first_run(root: Path) -> bool:
+    """Whether ``root`` holds nothing but the shards and labels of a first run killed before its manifest."""
+    for path in root.rglob("*"):
+        parts = path.relative_to(root).parts
+        if parts in (("data",), ("labels",)) and path.is_dir():
+            continue
+        if len(parts) == 2 and parts[0] in ("data", "labels") and path.suffix in (".parquet", ".tmp"):
+            continue
+        if parts != (f".{MANIFEST}.tmp",):
+            return False
+    return True
+
+
 def _atomic_write(path: Path, write) -> None:
     tmp = path.with_name(f".{path.name}.tmp")
     write(tmp)
@@ -169,17 +224,25 @@ class ShardWriter:
 
     def __init__(self, root: str | Path, rate_hz: float, image_features: list[str]):
         self.root = Path(root)
-        existing = load_manifest(self.root)
+        if self.root.exists() and not self.root.is_dir():
+            raise DatasetError(self.root, "not a directory")
+        existing = _read_manifest(self.root)
+        if existing is None and self.root.is_dir() and not _holds_only_an_interrupted_first_run(self.root):
+            raise DatasetError(self.root, "not empty and not a cdp-segment dataset (no manifest.json); "
+                                          "refusing to write into it: choose a new or empty directory")
         self.manifest = existing or {
             "schema_version": SCHEMA_VERSION, "rate_hz": rate_hz, "features": {}, "stats": {},
             "episodes": [], "shards": []}
         if self.manifest["schema_version"] != SCHEMA_VERSION:
-            raise ValueError(f"{self.root / MANIFEST}: schema version {self.manifest['schema_version']}, "
-                             f"this cdp-segment writes {SCHEMA_VERSION}")
+            raise DatasetError(self.root / MANIFEST, f"schema version {self.manifest['schema_version']}, "
+                                                     f"this cdp-segment writes {SCHEMA_VERSION}")
         if abs(self.manifest["rate_hz"] - rate_hz) > 1e-9:
-            raise ValueError(f"{self.root / MANIFEST}: dataset rate is {self.manifest['rate_hz']} Hz, not {rate_hz} Hz")
+            raise DatasetError(self.root / MANIFEST, f"dataset rate is {self.manifest['rate_hz']} Hz, not {rate_hz} Hz")
         known = [f for f in self.manifest["features"] if f.startswith("observation.images.")]
         self.image_features = known or image_features
+        # Set by the dataset, or else by the first episode added; every later episode must match.
+        self.image_shapes = {f: self.manifest["features"][f]["shape"] for f in known
+                             if "shape" in self.manifest["features"][f]}
         # A dataset made before the column existed keeps its schema.
         self.plug_in_hand = existing is None or PLUG_IN_HAND in existing["features"]
         self.schema = arrow_schema(self.image_features, self.plug_in_hand)
@@ -200,6 +263,12 @@ class ShardWriter:
         return [IMAGE_SOURCES[f][0] for f in self.image_features if IMAGE_SOURCES[f][0] not in episode.images]
 
     def add(self, episode: Episode, seg: Segmentation, source: str) -> dict:
+        """Take a segmented episode into the next commit; ``IncompatibleEpisode`` if it does not fit."""
+        if missing := self.missing_images(episode):
+            raise IncompatibleEpisode(f"no {missing[0]} stream, which the dataset has")
+        shapes = {f: self.image_shapes.get(f) or image_shape(episode, f) for f in self.image_features}
+        if mismatch := shape_mismatch(episode, shapes):
+            raise IncompatibleEpisode(mismatch)
         columns = episode_columns(episode, seg, self.image_features)
         connector = seg.facts["connector"]
         table = _table(columns, self.schema, self._next_episode, self._next_row, connector)
@@ -211,7 +280,7 @@ class ShardWriter:
         for phase, t in zip(seg.phases, columns["timestamp"], strict=True):
             span = phases.setdefault(phase, [float(t), float(t)])
             span[1] = float(t)
-        label_name = f"labels/{Path(source).stem}.parquet"
+        label_name = f"labels/episode-{self._next_episode:06d}.parquet"
         row = {"episode_index": self._next_episode, "connector": connector, "outcome": seg.facts["outcome"],
                "termination_reason": seg.facts["termination_reason"], "duration_s": seg.facts["duration_s"],
                "fz_mean_n": seg.facts["fz_mean_n"], "fz_max_n": seg.facts["fz_max_n"], "phases": phases,
@@ -221,15 +290,21 @@ class ShardWriter:
         self._labels[label_name] = pa.table({"timestamp": columns["timestamp"],
                                              "phase": pa.array(seg.phases).dictionary_encode()})
         self._new_episodes.append(row)
+        self.image_shapes = shapes
         self._sources.add(source)
         self._next_episode += 1
         self._next_row += n
         return row
 
+    def _committed_files(self) -> set[str]:
+        return {*self.manifest["shards"], *(e["labels"] for e in self.manifest["episodes"])}
+
     def commit(self) -> None:
         """Write the shard and labels under temporary names, rename them, then replace the manifest."""
         if not self._tables:
             return
+        if clash := sorted({self.shard_name, *self._labels} & self._committed_files()):
+            raise DatasetError(self.root / clash[0], "already part of the dataset; not overwritten")
         (self.root / "data").mkdir(parents=True, exist_ok=True)
         (self.root / "labels").mkdir(parents=True, exist_ok=True)
 
@@ -242,11 +317,8 @@ class ShardWriter:
         for name, table in self._labels.items():
             _atomic_write(self.root / name, lambda tmp, t=table: pq.write_table(t, tmp, compression="zstd"))
         manifest = dict(self.manifest)
-        first = self._tables[0]
-        shapes = {name: list(cv2.imdecode(np.frombuffer(first.column(name)[0].as_py(), np.uint8),
-                                          cv2.IMREAD_COLOR).shape) for name in self.image_features}
         manifest["features"] = {
-            **{name: {"dtype": "image", "encoding": IMAGE_SOURCES[name][1], "shape": shapes[name]}
+            **{name: {"dtype": "image", "encoding": IMAGE_SOURCES[name][1], "shape": self.image_shapes[name]}
                for name in self.image_features},
             **{name: {"dtype": "float32", "shape": [n]} for name, n in vector_features(self.plug_in_hand).items()},
             "timestamp": {"dtype": "float32", "shape": [1]}, "phase": {"dtype": "string"},

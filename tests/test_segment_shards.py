@@ -104,10 +104,10 @@ def test_unsegmentable_and_bad_episodes_are_skipped_with_a_reason(runs, tmp_path
     with pytest.raises(UnsegmentableEpisode, match="never touched the socket"):
         segment_episode(read_episode(odd / "hover_s000000.mcap"), 10.0)
     result = CliRunner().invoke(segment_main, [str(odd), "--out", str(tmp_path / "ds")])
-    assert result.exit_code == 0, result.output
+    assert result.exit_code == 1, result.output  # nothing usable
     assert "skipped hover_s000000.mcap: never touched the socket (Fz never exceeded z_th1 = 0.8 N)" in result.output
     assert "skipped zero_s000000.mcap: empty file (0 bytes)" in result.output
-    assert "0 episodes added" in result.output and not (tmp_path / "ds" / "manifest.json").exists()
+    assert "no episode added to" in result.stderr and not (tmp_path / "ds" / "manifest.json").exists()
 
 
 @pytest.fixture(scope="module")
