@@ -2,9 +2,11 @@
 
 A run directory holds ``<connector>_s<seed>.mcap`` files and ``index.json`` (rewritten atomically
 after every finished episode). Rerunning the same command skips finished episodes; an episode cut
-short by a crash is left as ``*.mcap.partial`` and is recorded again. A rerun that asks for another
-controller or other simulator settings than the finished episodes were recorded with is refused, so a
-run never mixes the two.
+short by a crash is left as ``*.mcap.partial`` and is recorded again. A finished episode counts only
+if it was recorded as the rerun would record it: the same controller, connector spec, simulator
+settings and controller description (each episode's metadata and index row carry their digests).
+Anything else is refused, saying what changed, so a run never mixes two setups; so are episodes of
+an older cdp-collect, which did not record all of these. One run at a time records into a directory.
 """
 
 from __future__ import annotations
@@ -17,13 +19,20 @@ from contextlib import contextmanager
 from dataclasses import dataclass
 from multiprocessing import get_context
 from pathlib import Path
+from typing import Any
 
+from cdp_data.controllers import controller_factory
 from cdp_data.errors import EpisodeFileError
 from cdp_data.mcap_writer import EPISODE_METADATA, PARTIAL_SUFFIX
 from cdp_sim.config import SimConfig
+from cdp_sim.connectors import ConnectorSpec, load_connector
+from cdp_sim.errors import ConfigError
 from cdp_sim.tomlconfig import dataclass_from_dict, dataclass_to_dict, table_digest
 
 INDEX_NAME = "index.json"
+LOCK_NAME = ".cdp-collect.lock"
+ELSEWHERE = "record this run into another --out"
+ROW_KEYS = frozenset({"file", "connector", "seed", "controller", "success", "termination_reason", "duration_s"})
 
 
 @dataclass(frozen=True)
@@ -33,13 +42,25 @@ class Job:
     controller: str
 
     @property
+    def connector_name(self) -> str:
+        return Path(self.connector).stem  # a connector given as a TOML path is named by its file
+
+    @property
     def filename(self) -> str:
-        name = Path(self.connector).stem  # a connector given as a TOML path is named by its file
-        return f"{name}_s{self.seed:06d}.mcap"
+        return f"{self.connector_name}_s{self.seed:06d}.mcap"
 
 
 def plan_jobs(connectors: list[str], episodes: int, seed: int, controller: str) -> list[Job]:
-    """Episode i of every connector uses seed ``seed + i``."""
+    """Episode i of every connector uses seed ``seed + i``. A connector's name is its episodes' identity
+    (file names, metadata, reports), so two entries naming one connector are refused."""
+    named: dict[str, str] = {}
+    for connector in connectors:
+        name = Job(connector, seed, controller).connector_name
+        if name in named:
+            raise ConfigError(connector, f"names connector '{name}' too (as does {named[name]}), so their "
+                                         f"episodes would share file names; list a connector once, or give a "
+                                         f"variant its own name (its file's and its 'name' field)")
+        named[name] = connector
     return [Job(c, seed + i, controller) for c in connectors for i in range(episodes)]
 
 
@@ -47,31 +68,33 @@ def sim_config_hash(cfg: SimConfig) -> str:
     return table_digest(dataclass_to_dict(cfg))
 
 
+def connector_digest(spec: ConnectorSpec) -> str:
+    return table_digest(dataclass_to_dict(spec))
+
+
+def controller_digest(description: dict) -> str:
+    """The digest of everything a controller's ``describe()`` reports about how it acts."""
+    return table_digest(description)
+
+
+def _episode_metadata(path: Path) -> dict[str, str]:
+    """The episode metadata record of a finished file (values as stored); empty where it cannot be read."""
+    from mcap.reader import make_reader
+
+    try:
+        with path.open("rb") as f:
+            return next((r.metadata for r in make_reader(f).iter_metadata() if r.name == EPISODE_METADATA), {})
+    except Exception:  # an unreadable leftover: its callers treat it as not recorded
+        return {}
+
+
 def _row_from_file(path: Path) -> dict | None:
-    from mcap.reader import make_reader
-
+    m = _episode_metadata(path)
     try:
-        with path.open("rb") as f:
-            for record in make_reader(f).iter_metadata():
-                if record.name == EPISODE_METADATA:
-                    m = record.metadata
-                    return {"file": path.name, "connector": m["connector"], "seed": int(m["seed"]),
-                            "controller": m["controller"], "success": m["outcome"] == "success",
-                            "termination_reason": m["termination_reason"], "duration_s": float(m["duration_s"])}
-    except Exception:  # an unreadable leftover is simply recorded again
-        return None
-    return None
-
-
-def _recorded_sim_config(path: Path) -> SimConfig | None:
-    """The simulator settings an episode file was recorded with (fields added since at their defaults)."""
-    from mcap.reader import make_reader
-
-    try:
-        with path.open("rb") as f:
-            m = next(r.metadata for r in make_reader(f).iter_metadata() if r.name == EPISODE_METADATA)
-        return dataclass_from_dict(SimConfig, json.loads(m["sim_config"]), str(path))
-    except Exception:  # unreadable, or settings this version no longer knows
+        return {"file": path.name, "connector": m["connector"], "seed": int(m["seed"]),
+                "controller": m["controller"], "success": m["outcome"] == "success",
+                "termination_reason": m["termination_reason"], "duration_s": float(m["duration_s"])}
+    except (KeyError, ValueError):  # an unreadable leftover is simply recorded again
         return None
 
 
@@ -83,7 +106,8 @@ class RunIndex:
         self.rows: dict[str, dict] = {}
         if self.path.is_file():
             try:
-                self.rows = {r["file"]: r for r in json.loads(self.path.read_text())["episodes"]}
+                self.rows = {r["file"]: r for r in json.loads(self.path.read_text())["episodes"]
+                             if isinstance(r, dict) and r.keys() >= ROW_KEYS}
             except (json.JSONDecodeError, KeyError, TypeError):
                 self.rows = {}
         for mcap in out.glob("*.mcap"):  # finished files the index missed (killed right after the rename)
@@ -98,55 +122,149 @@ class RunIndex:
         os.replace(tmp, self.path)
 
 
+@contextmanager
+def run_lock(out: Path) -> Iterator[None]:
+    """Held while a run records into ``out``: two runs there at once would write the same ``.partial`` files."""
+    import fcntl
+
+    with (out / LOCK_NAME).open("a") as lock:
+        try:
+            fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise EpisodeFileError(out, "another cdp-collect is recording into this directory; wait for it to "
+                                        "finish, or record into another --out") from None
+        yield
+
+
 _ENVS: dict = {}
+
+
+def _controlled_env(job: Job, spec: ConnectorSpec, cfg: SimConfig):
+    """The (cached) environment of ``spec`` under ``cfg`` and a fresh controller for ``job`` in it."""
+    from cdp_sim.env import InsertionEnv
+
+    make_controller = controller_factory(job.controller)  # before the env: see controller_factory
+    key = (connector_digest(spec), sim_config_hash(cfg))  # what the env is built from, never an object's id
+    if key not in _ENVS:
+        _ENVS[key] = InsertionEnv(spec, cfg)
+    return _ENVS[key], make_controller(_ENVS[key])
 
 
 def record_episode(job: Job, out: Path, cfg: SimConfig) -> dict:
     """Run and record one episode (in this process); returns its index row."""
-    from cdp_data.controllers import controller_factory
     from cdp_data.recorder import EpisodeRecorder
-    from cdp_sim.env import InsertionEnv
     from cdp_sim.rollout import run_episode
 
-    make_controller = controller_factory(job.controller)  # before the env: see controller_factory
-    key = (job.connector, id(cfg))
-    if key not in _ENVS:
-        _ENVS[key] = InsertionEnv(job.connector, cfg)
-    env = _ENVS[key]
-    controller = make_controller(env)
+    spec = load_connector(job.connector)
+    env, controller = _controlled_env(job, spec, cfg)
     description = controller.describe()
     recorder = EpisodeRecorder(out / job.filename, controller=job.controller,
                                controller_config_hash=description["config_hash"],
                                thresholds=description.get("thresholds"),
-                               controller_config=description.get("config"))
+                               controller_config=description.get("config"),
+                               controller_digest=controller_digest(description))
     try:
         result = run_episode(env, controller, job.seed, observers=[recorder])
     except BaseException:
         recorder.writer.abort()
         raise
-    recorder.finish(result, cfg)
+    recorder.finish(result, cfg, spec)
     return {"file": job.filename, "connector": result.connector, "seed": result.seed, "controller": job.controller,
             "success": result.success, "termination_reason": result.termination_reason,
             "duration_s": round(result.duration_s, 4), "peak_fz_n": round(result.peak_fz_n, 4),
-            "wall_s": round(result.wall_s, 4), "sim_config_hash": sim_config_hash(cfg)}
+            "wall_s": round(result.wall_s, 4), "sim_config_hash": sim_config_hash(cfg),
+            "connector_digest": connector_digest(spec), "controller_digest": controller_digest(description)}
+
+
+def _changes(old: dict, new: dict, prefix: str = "") -> list[str]:
+    """``field old -> new`` for every leaf that differs between two settings tables."""
+    changed = []
+    for key in sorted(set(old) | set(new)):
+        a, b = old.get(key), new.get(key)
+        if isinstance(a, dict) and isinstance(b, dict):
+            changed += _changes(a, b, f"{prefix}{key}.")
+        elif a != b:
+            changed.append(f"{prefix}{key} {'unset' if a is None else json.dumps(a)} -> "
+                           f"{'unset' if b is None else json.dumps(b)}")
+    return changed
+
+
+def _listed(changes: list[str]) -> str:
+    return ", ".join(changes[:3]) + (f" and {len(changes) - 3} more" if len(changes) > 3 else "")
+
+
+def _recorded(meta: dict[str, str], key: str) -> Any:
+    """A JSON value of an episode's metadata; None where it is missing or unreadable."""
+    try:
+        return json.loads(meta[key])
+    except (KeyError, json.JSONDecodeError):
+        return None
+
+
+def _refuse_other_settings(path: Path, meta: dict[str, str], key: str, current: Any, subject: str,
+                           problem: str) -> None:
+    """Refuses unless the settings table ``key`` an episode recorded equals ``current`` (fields added to the
+    settings since then compare at their defaults)."""
+    if not isinstance(table := _recorded(meta, key), dict):
+        raise EpisodeFileError(path, f"records no {key} (an older cdp-collect wrote it, or it is unreadable), so a "
+                                     f"resume cannot tell whether {subject} changed; {ELSEWHERE}")
+    try:
+        recorded = dataclass_to_dict(dataclass_from_dict(type(current), table, str(path)))
+    except (ValueError, TypeError):  # settings this version no longer accepts
+        recorded = table
+    if changes := _changes(recorded, dataclass_to_dict(current)):
+        raise EpisodeFileError(path, f"{problem} ({_listed(changes)}); {ELSEWHERE}")
+
+
+def _refuse_other_controller(path: Path, meta: dict[str, str], job: Job, description: dict) -> None:
+    recorded_digest = meta.get("controller_digest")
+    if not recorded_digest:
+        raise EpisodeFileError(path, f"records no controller_digest (an older cdp-collect wrote it, or it is "
+                                     f"unreadable), so a resume cannot tell whether controller '{job.controller}' "
+                                     f"changed; {ELSEWHERE}")
+    if recorded_digest == controller_digest(description):
+        return
+    recorded = {"config_hash": meta.get("controller_config_hash"), "thresholds": _recorded(meta, "thresholds"),
+                "config": _recorded(meta, "controller_config")}
+    now = {"config_hash": description["config_hash"], "thresholds": description.get("thresholds") or {},
+           "config": description.get("config") or {}}
+    changes = _changes(recorded, now) or [f"description digest {recorded_digest} -> {controller_digest(description)}"]
+    raise EpisodeFileError(path, f"controller '{job.controller}' acts otherwise than when this episode was recorded "
+                                 f"({_listed(changes)}); {ELSEWHERE}")
+
+
+def _refuse_unlike_episodes(done: list[tuple[Job, dict]], out: Path, cfg: SimConfig) -> None:
+    """Refuses the resume where a finished episode was recorded otherwise than this run would record it. The
+    index's digests are the fast check; where one is missing or differs, the file's own metadata decides."""
+    specs = {c: load_connector(c) for c in {job.connector for job, _ in done}}
+    settings = sim_config_hash(cfg)
+    for job, row in done:
+        path, spec = out / job.filename, specs[job.connector]
+        if row["controller"] != job.controller:
+            raise EpisodeFileError(path, f"recorded with controller '{row['controller']}', not '{job.controller}'; "
+                                         f"{ELSEWHERE}")
+        if row.get("connector_digest") != connector_digest(spec):
+            _refuse_other_settings(path, _episode_metadata(path), "connector_spec", spec, f"connector {spec.name}",
+                                   f"connector {spec.name} changed since this episode was recorded")
+            row["connector_digest"] = connector_digest(spec)
+        if row.get("sim_config_hash") != settings:
+            _refuse_other_settings(path, _episode_metadata(path), "sim_config", cfg, "the simulator settings",
+                                   "recorded with other simulator settings (--config) than this run's")
+            row["sim_config_hash"] = settings
+    # Last, as it builds the controller (a policy loads its checkpoint); it reports the same on every connector.
+    first, _ = done[0]
+    description = _controlled_env(first, specs[first.connector], cfg)[1].describe()
+    for job, row in done:
+        if row.get("controller_digest") != controller_digest(description):
+            _refuse_other_controller(out / job.filename, _episode_metadata(out / job.filename), job, description)
+            row["controller_digest"] = controller_digest(description)
 
 
 def pending_jobs(jobs: list[Job], out: Path, index: RunIndex, cfg: SimConfig) -> tuple[list[Job], list[Path]]:
     """Jobs still to run, and leftover partial files from an interrupted run (to be redone)."""
-    settings = sim_config_hash(cfg)
-    for job in jobs:
-        if not (row := index.rows.get(job.filename)):
-            continue
-        if row["controller"] != job.controller:
-            raise EpisodeFileError(out / job.filename, f"recorded with controller '{row['controller']}', not "
-                                   f"'{job.controller}'; record this run into another --out")
-        # The index's digest is the fast check; where it is missing or from an older config layout, the
-        # file's own settings decide.
-        if row.get("sim_config_hash") != settings:
-            if _recorded_sim_config(out / job.filename) != cfg:
-                raise EpisodeFileError(out / job.filename, "recorded with other simulator settings (--config) "
-                                       "than this run's; record this run into another --out")
-            row["sim_config_hash"] = settings
+    done = [(job, row) for job in jobs if (row := index.rows.get(job.filename))]
+    if done:
+        _refuse_unlike_episodes(done, out, cfg)
     todo = [j for j in jobs if j.filename not in index.rows]
     stale = [out / (j.filename + PARTIAL_SUFFIX) for j in todo if (out / (j.filename + PARTIAL_SUFFIX)).exists()]
     return todo, stale

@@ -6,6 +6,7 @@ import sys
 import time
 from collections import Counter
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import click
 
@@ -14,6 +15,9 @@ from cdp_data.errors import EpisodeFileError
 from cdp_sim.config import SimConfig, load_sim_config
 from cdp_sim.connectors import load_connector, shipped_connector_names
 from cdp_sim.errors import ConfigError
+
+if TYPE_CHECKING:
+    from cdp_data.collect import Job, RunIndex
 
 
 def _fail(message: str) -> None:
@@ -25,7 +29,7 @@ def _fail(message: str) -> None:
 @click.option("--connector", "connectors", default="te_mini_umnl_6", show_default=True,
               help="Connector name(s), comma-separated, paths to connector TOML files, or 'all'.")
 @click.option("--episodes", default=5, show_default=True, type=click.IntRange(min=1), help="Episodes per connector.")
-@click.option("--seed", default=0, show_default=True, type=int, help="Episode i uses seed SEED + i.")
+@click.option("--seed", default=0, show_default=True, type=click.IntRange(min=0), help="Episode i uses seed SEED + i.")
 @click.option("--out", type=click.Path(file_okay=False, path_type=Path), default=Path("runs/collect"),
               show_default=True, help="Run directory: one MCAP per episode plus index.json.")
 @click.option("--workers", default=1, show_default=True, type=click.IntRange(min=1),
@@ -44,27 +48,40 @@ def main(connectors: str, episodes: int, seed: int, out: Path, workers: int, con
         for name in shipped_connector_names():
             click.echo(name)
         return
+    names = shipped_connector_names() if connectors == "all" else [
+        c.strip() for c in connectors.split(",") if c.strip()]
+    if not names:
+        _fail(f"--connector {connectors!r} names no connector (give names, .toml paths or 'all'; "
+              f"--list-connectors prints the names)")
     try:
         cfg = load_sim_config(config_path) if config_path else SimConfig()
-        names = shipped_connector_names() if connectors == "all" else [
-            c.strip() for c in connectors.split(",") if c.strip()]
         for name in names:
             load_connector(name)
         known = available_controllers()
         if controller.partition(":")[0] not in known:
             raise ControllerError(f"unknown controller '{controller}' (available: {', '.join(known)})")
         _collect(names, episodes, seed, out, workers, controller, cfg, strip_path)
-    except (ConfigError, ControllerError, EpisodeFileError) as err:
+    except (ConfigError, ControllerError, EpisodeFileError, OSError) as err:
         _fail(str(err))
 
 
 def _collect(names: list[str], episodes: int, seed: int, out: Path, workers: int, controller: str,
              cfg: SimConfig, strip_path: Path | None) -> None:
-    from cdp_data.collect import RunIndex, pending_jobs, plan_jobs, run_jobs
+    from cdp_data.collect import RunIndex, plan_jobs, run_lock
 
-    out.mkdir(parents=True, exist_ok=True)
-    index = RunIndex(out)
     jobs = plan_jobs(names, episodes, seed, controller)
+    out.mkdir(parents=True, exist_ok=True)
+    with run_lock(out):
+        _record(jobs, RunIndex(out), out, workers, cfg)
+    if strip_path is not None:
+        from cdp_sim.strip import save_episode_strip
+
+        click.echo(f"strip: {save_episode_strip(names[0], seed, strip_path, config=cfg)}")
+
+
+def _record(jobs: list[Job], index: RunIndex, out: Path, workers: int, cfg: SimConfig) -> None:
+    from cdp_data.collect import pending_jobs, run_jobs
+
     todo, stale = pending_jobs(jobs, out, index, cfg)
     if len(todo) < len(jobs):
         click.echo(f"resuming: {len(jobs) - len(todo)} of {len(jobs)} episodes already recorded in {out}")
@@ -76,6 +93,9 @@ def _collect(names: list[str], episodes: int, seed: int, out: Path, workers: int
             bar.update(1)
     wall = time.perf_counter() - start
     rows = [index.rows[j.filename] for j in jobs if j.filename in index.rows]
+    if others := len(index.rows) - len(rows):
+        click.echo(f"note: {out} also holds {others} episodes outside this command's plan (other connectors, seeds "
+                   f"or --episodes); tools reading {out} use them too")
     for r in rows:
         click.echo(f"{r['connector']:24s} seed {r['seed']:5d}  {'success' if r['success'] else 'FAILURE':8s} "
                    f"{r['termination_reason']:12s} {r['duration_s']:5.2f} s")
@@ -84,10 +104,6 @@ def _collect(names: list[str], episodes: int, seed: int, out: Path, workers: int
     failures = ", ".join(f"{k}: {v}" for k, v in sorted(reasons.items())) or "none"
     click.echo(f"{successes}/{len(rows)} succeeded; failures by reason: {failures}; "
                f"{len(todo)} recorded in {wall:.1f} s wall -> {out}")
-    if strip_path is not None:
-        from cdp_sim.strip import save_episode_strip
-
-        click.echo(f"strip: {save_episode_strip(names[0], seed, strip_path, config=cfg)}")
 
 
 if __name__ == "__main__":

@@ -1,15 +1,16 @@
 """Crash-safe writing of one episode as a ROS 2 MCAP file.
 
-The file is written under ``<name>.partial`` and renamed into place by ``finish``; the writer closes
-an MCAP chunk and flushes at least once a second, so a killed recorder leaves a ``.partial`` file
-whose complete chunks the reader can recover.
+The file is written under ``<name>.partial`` and renamed into place by ``finish``. The writer closes
+an MCAP chunk and flushes (fsync) whenever the message stamps have advanced ``flush_interval_s`` of
+sim time since the last flush, so a killed recorder leaves a ``.partial`` file whose complete chunks
+the reader can recover, losing at most that much sim time. Flushing follows the stamps, never the
+wall clock, so the same episode gives the same bytes however busy the machine is.
 """
 
 from __future__ import annotations
 
 import json
 import os
-import time
 from pathlib import Path
 
 from mcap.writer import CompressionType, Writer
@@ -36,8 +37,8 @@ class EpisodeWriter:
         self._writer.start(profile="ros2", library=f"contactdp/{FORMAT_VERSION}")
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, int] = {}
-        self._flush_interval_s = flush_interval_s
-        self._last_flush = time.monotonic()
+        self._flush_interval_ns = int(round(flush_interval_s * 1e9))
+        self._last_flush_ns: int | None = None  # where the interval counts from: the first stamp, then each flush's
         self.message_count = 0
 
     def _channel(self, key: str, msgtype: str) -> int:
@@ -58,13 +59,15 @@ class EpisodeWriter:
         self._writer.add_message(self._channel(key, msgtype), log_time=stamp_ns, publish_time=stamp_ns,
                                  data=ros2.serialize(message), sequence=self.message_count)
         self.message_count += 1
-        if time.monotonic() - self._last_flush >= self._flush_interval_s:
+        if self._last_flush_ns is None:
+            self._last_flush_ns = stamp_ns
+        if stamp_ns - self._last_flush_ns >= self._flush_interval_ns:
             self.flush()
+            self._last_flush_ns = stamp_ns
 
     def flush(self) -> None:
         self._writer.flush()
         os.fsync(self._file.fileno())
-        self._last_flush = time.monotonic()
 
     def add_metadata(self, name: str, values: dict) -> None:
         """MCAP metadata holds strings: non-string values are stored as JSON."""

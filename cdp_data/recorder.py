@@ -10,8 +10,9 @@ import numpy as np
 import cdp_data
 from cdp_data import ros2
 from cdp_data.mcap_writer import EPISODE_METADATA, FORMAT_VERSION, EpisodeWriter
+from cdp_sim.connectors import ConnectorSpec
 from cdp_sim.rollout import EpisodeResult, Transition
-from cdp_sim.tomlconfig import dataclass_to_dict
+from cdp_sim.tomlconfig import dataclass_to_dict, table_digest
 
 JPEG_QUALITY = 90
 
@@ -30,14 +31,18 @@ def encode_rgb(image: np.ndarray, fmt: str) -> bytes:
 
 class EpisodeRecorder:
     """Writes observations at the policy rate, the wrench and TCP at the controller rate, the commanded
-    increments and (for the demonstrator) the phase; episode facts go into a metadata record."""
+    increments and (for the demonstrator) the phase; episode facts go into a metadata record.
+
+    ``controller_digest`` identifies everything the controller reported about itself and ``finish``'s
+    ``connector`` the full connector spec: a resumed collection compares both with its own."""
 
     def __init__(self, path: str | Path, controller: str, controller_config_hash: str = "",
                  thresholds: dict | None = None, controller_config: dict | None = None,
-                 flush_interval_s: float = 1.0):
+                 flush_interval_s: float = 1.0, controller_digest: str = ""):
         self.writer = EpisodeWriter(path, flush_interval_s=flush_interval_s)
         self.controller = controller
         self.controller_config_hash = controller_config_hash
+        self.controller_digest = controller_digest
         self.thresholds = thresholds or {}
         self.controller_config = controller_config or {}
         self._reset_info: dict = {}
@@ -82,8 +87,13 @@ class EpisodeRecorder:
             self.writer.write("plug_in_hand", ros2.pose_stamped(t, "gripper", truth["plug_in_gripper_m"],
                                                                 truth["plug_in_gripper_quat_wxyz"]), t)
 
-    def finish(self, result: EpisodeResult, sim_config) -> Path:
+    def finish(self, result: EpisodeResult, sim_config, connector: ConnectorSpec | None = None) -> Path:
         info = self._reset_info
+        sim_table = dataclass_to_dict(sim_config)
+        spec = {}
+        if connector is not None:
+            table = dataclass_to_dict(connector)
+            spec = {"connector_spec": table, "connector_digest": table_digest(table)}
         self.writer.add_metadata(EPISODE_METADATA, {
             "format_version": FORMAT_VERSION,
             "package_version": cdp_data.__version__,
@@ -92,6 +102,7 @@ class EpisodeRecorder:
             "randomization": info.get("draw", {}),
             "controller": self.controller,
             "controller_config_hash": self.controller_config_hash,
+            "controller_digest": self.controller_digest,
             "outcome": "success" if result.success else "failure",
             "termination_reason": result.termination_reason,
             "duration_s": f"{result.duration_s:.4f}",
@@ -99,6 +110,8 @@ class EpisodeRecorder:
             "controller_config": self.controller_config,
             # z_th of the paper's insertion phase: the TCP height at which this plug is fully mated.
             "mated_tcp_z_m": info.get("privileged", {}).get("mated_tcp_z_m"),
-            "sim_config": dataclass_to_dict(sim_config),
+            "sim_config": sim_table,
+            "sim_config_hash": table_digest(sim_table),
+            **spec,
         })
         return self.writer.finish()
