@@ -41,7 +41,7 @@ def main(episodes: tuple[Path, ...], topic_map: Path | None) -> None:
             rate = (n - 1) / ((stream.stamps_ns[-1] - stream.stamps_ns[0]) / 1e9) if n > 1 else 0.0
             click.echo(f"  {key:20s} {mapping.topic(key):34s} {n:6d} msgs  {rate:7.1f} Hz")
         if episode.recovery:
-            click.echo(f"  warning: {episode.recovery}")
+            click.echo(f"  {'warning' if episode.cut_short else 'note'}: {episode.recovery}")
     if bad:
         sys.exit(1)
 

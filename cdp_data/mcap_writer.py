@@ -33,7 +33,8 @@ class EpisodeWriter:
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._partial = partial_path(self.path)
         self._file = self._partial.open("wb")
-        self._writer = Writer(self._file, chunk_size=512 * 1024, compression=CompressionType.ZSTD)
+        self._writer = Writer(self._file, chunk_size=512 * 1024, compression=CompressionType.ZSTD,
+                              enable_data_crcs=True)
         self._writer.start(profile="ros2", library=f"contactdp/{FORMAT_VERSION}")
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, int] = {}

@@ -4,6 +4,9 @@ Per episode (``episode_metrics``), from the wrench and TCP pose as recorded, so 
 gives the same numbers as a sim log:
 
 - **Window**: the whole episode, from the first to the last ``header.stamp`` of the wrench stream.
+  The wrench must span the episode (``MIN_WRENCH_COVERAGE`` of it: of its streams' stamps, and of the
+  ``duration_s`` its metadata records); an episode whose wrench stops early or starts late is left
+  out, never measured over the stretch it has.
 - **Fz**: the recorded ``wrench`` z force in N, taken as the topic contract defines it: tared at
   episode start, **+Fz when the environment pushes the plug up** (pressing on the socket reads
   positive). No offset is subtracted here; a bag from an untared sensor must be tared upstream.
@@ -50,6 +53,7 @@ from cdp_sim.tomlconfig import read_toml
 SIDECAR_NAME = "episodes.toml"
 GROUP_KEYS = ("connector", "controller", "run")
 OUTCOMES = ("success", "failure", "unknown")
+MIN_WRENCH_COVERAGE = 0.95  # of the episode's duration; sensors of a real bag start and stop a little apart
 _SIDECAR_FIELDS = {"connector": str, "controller": str, "outcome": str, "termination_reason": str,
                    "mated_tcp_z_m": float}
 
@@ -180,6 +184,7 @@ def episode_metrics(episode: Episode, run: str = "", sidecar: dict | None = None
     if len(wrench.stamps_ns) < 2:
         raise EpisodeFileError(episode.path, f"wrench has {len(wrench.stamps_ns)} sample(s): no time span "
                                              "to average the force over")
+    _check_wrench_spans_episode(episode, wrench.stamps_ns)
     facts = episode_facts(episode.metadata, sidecar)
     stamps, fz = wrench.stamps_ns, wrench.values[:, 2]
     start, end = int(stamps[0]), int(stamps[-1])
@@ -191,6 +196,19 @@ def episode_metrics(episode: Episode, run: str = "", sidecar: dict | None = None
         outcome=outcome, termination_reason=reason, outcome_source=facts.source,
         completion_time_s=(done - start) / 1e9, mean_fz_n=time_average(stamps, fz), peak_fz_n=float(fz.max()),
         duration_s=(end - start) / 1e9, wrench_samples=len(stamps))
+
+
+def _check_wrench_spans_episode(episode: Episode, stamps_ns: np.ndarray) -> None:
+    duration_ns = episode.end_ns - episode.start_ns
+    recorded_s = episode.metadata.get("duration_s")
+    if isinstance(recorded_s, int | float) and math.isfinite(recorded_s):
+        duration_ns = max(duration_ns, int(recorded_s * 1e9))
+    covered_ns = int(stamps_ns[-1] - stamps_ns[0])
+    if covered_ns < MIN_WRENCH_COVERAGE * duration_ns:
+        first, last = ((int(t) - episode.start_ns) / 1e9 for t in (stamps_ns[0], stamps_ns[-1]))
+        raise EpisodeFileError(episode.path, f"the wrench spans {covered_ns / 1e9:.2f} s ({first:.2f}–{last:.2f} s) of "
+                                             f"the episode's {duration_ns / 1e9:.2f} s: the force metrics and the "
+                                             "completion time need it throughout")
 
 
 def _judge_by_height(episode: Episode, mated_z_m: float, end_ns: int) -> tuple[str, str, int]:

@@ -1,14 +1,16 @@
 """The evaluation report: the paper's metric tables (Markdown, CSV, HTML), plots (PNG) and a terminal summary.
 
 Inputs are run directories of episode files (``cdp-collect`` runs, policy rollouts, real bags);
-every file that is not reported is listed with the reason (``LeftOut``), in the report and in the
-terminal. Definitions of the metrics are in ``cdp_data.metrics``.
+every file that is not reported is listed with the reason (``LeftOut``), and every file used although
+it was not whole with the reader's note, in the report and in the terminal. Definitions of the
+metrics are in ``cdp_data.metrics``.
 """
 
 from __future__ import annotations
 
 import csv
 import html
+import io
 import json
 import math
 import re
@@ -41,7 +43,7 @@ from cdp_data.paper_reference import PaperRow
 from cdp_data.segment import UnsegmentableEpisode, segment_episode
 from cdp_data.topics import DEFAULT_TOPIC_MAP, TopicMap
 
-REQUIRED_STREAMS = ("wrench",)  # the metrics need only the wrench; a bag without a camera still reports
+REQUIRED_STREAMS = ("wrench", "tcp_pose")  # what the metrics read; a bag without a camera still reports
 PHASE_RATE_HZ = 10.0  # segmentation steps for colouring traces by phase
 PHASE_COLORS = {"approach": "#4c78a8", "alignment": "#f58518", "insertion": "#54a24b"}
 UNLABELLED = "unlabelled"
@@ -79,6 +81,10 @@ class EpisodeRecord:
     metrics: EpisodeMetrics
     trace: FzTrace
     rrd: Path | None = None
+    recovery: str | None = None  # the reader's note on a file that was not whole but lost no message
+
+    def note(self) -> str | None:
+        return f"used {self.metrics.file}: {self.recovery}" if self.recovery else None
 
 
 @dataclass(frozen=True)
@@ -127,7 +133,7 @@ def episode_phases(episode: Episode, times_ns: np.ndarray) -> list[str] | None:
     the episode cannot be segmented (it never touched the socket)."""
     try:
         seg = segment_episode(episode, PHASE_RATE_HZ)
-    except (UnsegmentableEpisode, KeyError):  # KeyError: a bag without TCP poses
+    except UnsegmentableEpisode:
         return None
     index = np.clip(np.searchsorted(seg.times_ns, times_ns, side="right") - 1, 0, len(seg.phases) - 1)
     return [seg.phases[i] for i in index]
@@ -143,11 +149,14 @@ def fz_trace(episode: Episode) -> FzTrace:
 
 def load_episode(path: Path, run: str, sidecar: Sidecar,
                  topic_map: TopicMap = DEFAULT_TOPIC_MAP) -> tuple[Episode, EpisodeRecord]:
-    """Read one episode and compute its metrics; ``EpisodeFileError`` says why it cannot be reported."""
+    """Read one episode and compute its metrics; ``EpisodeFileError`` says why it cannot be reported.
+    A file that was not whole is used, with the reader's note, exactly when no recorded message is
+    missing (as ``cdp-segment`` does)."""
     episode = read_episode(path, topic_map, required=REQUIRED_STREAMS)
-    if episode.recovery:
+    if episode.cut_short:
         raise EpisodeFileError(path, f"{episode.recovery}; an episode cut short would bias the metrics")
-    return episode, EpisodeRecord(episode_metrics(episode, run, sidecar.for_file(path.name)), fz_trace(episode))
+    metrics = episode_metrics(episode, run, sidecar.for_file(path.name))
+    return episode, EpisodeRecord(metrics, fz_trace(episode), recovery=episode.recovery)
 
 
 # ----------------------------------------------------------------------------- tables
@@ -180,6 +189,13 @@ class Table:
         if max_rows is not None and len(self.rows) > max_rows:
             lines.append(f"... {len(self.rows) - max_rows} more rows in report.md")
         return "\n".join(lines)
+
+    def to_csv(self) -> str:
+        buf = io.StringIO()
+        writer = csv.writer(buf)
+        writer.writerow(self.header)
+        writer.writerows(self.rows)
+        return buf.getvalue()
 
 
 def format_stat(stat: Stat, digits: int) -> str:
@@ -486,6 +502,9 @@ def _markdown(content: ReportContent, episodes: Table, files: ReportFiles, out: 
     parts = ["# Evaluation report", "", "Runs:", "", *[f"- {line}" for line in _inputs_lines(content)], "",
              f"{len(content.records)} episodes reported, {len(content.left_out)} left out.", ""]
     parts += ["## Left out", ""] + ([f"- {item.line()}" for item in content.left_out] or ["- nothing"]) + [""]
+    notes = [note for r in content.records if (note := r.note())]
+    if notes:
+        parts += ["## Recovered files", ""] + [f"- {note}" for note in notes] + [""]
     parts += ["## Metrics", ""] + [t.to_markdown() for t in content.tables]
     parts += ["## Plots", ""] + [f"![{p.stem}]({p.relative_to(out)})" for p in files.plots] + [""]
     parts += ["## Definitions", "", DEFINITIONS, "", episodes.to_markdown()]
@@ -508,13 +527,15 @@ _CSS = ("body{font-family:sans-serif;margin:2em;max-width:1400px}table{border-co
 def _html(content: ReportContent, episodes: Table, files: ReportFiles, out: Path) -> str:
     esc = html.escape
     left = "".join(f"<li>{esc(item.line())}</li>" for item in content.left_out) or "<li>nothing</li>"
+    notes = "".join(f"<li>{esc(note)}</li>" for r in content.records if (note := r.note()))
+    recovered = f"<h2>Recovered files</h2><ul>{notes}</ul>" if notes else ""
     plots = "".join(f"<figure><img src='{esc(p.relative_to(out).as_posix())}' alt='{esc(p.stem)}'></figure>"
                     for p in files.plots)
     inputs = "".join(f"<li>{esc(line)}</li>" for line in _inputs_lines(content))
     return ("<!DOCTYPE html><html><head><meta charset='utf-8'><title>contactdp evaluation report</title>"
             f"<style>{_CSS}</style></head><body><h1>Evaluation report</h1><ul>{inputs}</ul>"
             f"<p>{len(content.records)} episodes reported, {len(content.left_out)} left out.</p>"
-            f"<h2>Left out</h2><ul class='left'>{left}</ul>"
+            f"<h2>Left out</h2><ul class='left'>{left}</ul>{recovered}"
             f"<h2>Metrics</h2>{''.join(t.to_html() for t in content.tables)}"
             f"<h2>Plots</h2>{plots}<h2>Definitions</h2><p>{esc(DEFINITIONS)}</p>{episodes.to_html()}"
             "</body></html>\n")
@@ -535,6 +556,7 @@ def terminal_summary(content: ReportContent, files: ReportFiles | None = None, m
         runs_only = 1 + sum(not h.startswith("paper ") for h in side.header[1:])
         lines.append(Table(side.title, side.header[:runs_only], [r[:runs_only] for r in side.rows]).to_text()
                      + ("\n(the paper's reference columns are in report.md)" if runs_only < len(side.header) else ""))
+    lines += [note for r in content.records if (note := r.note())]
     for item in content.left_out[:max_left_out]:
         lines.append(item.line())
     if len(content.left_out) > max_left_out:

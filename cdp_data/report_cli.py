@@ -69,7 +69,7 @@ def main(runs: tuple[str, ...], out: Path | None, group_by: str, rrd: bool, comp
     """Report success rate, completion time and vertical forces of the episodes in RUNS_DIR… (paper, Tables I/II)."""
     try:
         mapping = load_topic_map(topic_map) if topic_map else DEFAULT_TOPIC_MAP
-    except (TopicMapError, ConfigError) as err:
+    except TopicMapError as err:
         _fail(str(err))
     if view_episode is not None:
         _view(view_episode, out, mapping)

@@ -174,7 +174,7 @@ def _log_outcome(rec: rr.RecordingStream, episode: Episode, metrics: EpisodeMetr
         lines += [f"- completion time: {metrics.completion_time_s:.3f} s", f"- mean Fz: {metrics.mean_fz_n:.3f} N",
                   f"- peak Fz: {metrics.peak_fz_n:.3f} N", f"- outcome from: {metrics.outcome_source}"]
     if episode.recovery:
-        lines.append(f"- warning: {episode.recovery}")
+        lines.append(f"- {'warning' if episode.cut_short else 'note'}: {episode.recovery}")
     rec.log("outcome", rr.TextDocument("\n".join(lines), media_type="text/markdown"), static=True)
     _set_time(rec, episode.end_ns)
     rec.log("events", rr.TextLog(f"outcome: {outcome} ({reason})", level="INFO" if outcome == "success" else "WARN"))

@@ -111,6 +111,9 @@ def segment_into(writer, files: list[Path], mapping=DEFAULT_TOPIC_MAP, rate_hz: 
                 continue
             try:
                 episode = read_episode(path, mapping)
+                if episode.cut_short:  # its metadata still says how the whole episode ended
+                    raise UnsegmentableEpisode(f"{episode.recovery}; an episode cut short would end on a wrong "
+                                               "terminal label")
                 missing = writer.missing_images(episode)
                 if missing:
                     raise UnsegmentableEpisode(f"missing topic {mapping.topic(missing[0])} ({missing[0]})")

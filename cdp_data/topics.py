@@ -13,10 +13,11 @@ The table is in docs/topics.md.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
 
 from cdp_data.errors import TopicMapError
+from cdp_sim.errors import ConfigError
 from cdp_sim.tomlconfig import read_toml
 
 IMAGE_TYPES = ("sensor_msgs/msg/CompressedImage", "sensor_msgs/msg/Image")
@@ -60,10 +61,20 @@ CONTRACT: dict[str, TopicSpec] = {s.key: s for s in (
 
 @dataclass(frozen=True)
 class TopicMap:
-    """Contract key → the topic name used in a particular file."""
+    """Contract key → the topic name used in a particular file; one topic feeds one stream."""
 
     topics: dict[str, str]
     source: str = "default"
+
+    def __post_init__(self) -> None:
+        reader: dict[str, str] = {}
+        for key, topic in self.topics.items():
+            if topic in reader:
+                first = reader[topic]
+                raise TopicMapError(self.source, f"streams '{first}'{_default_note(first, topic)} and '{key}'"
+                                                 f"{_default_note(key, topic)} both read {topic}: a topic feeds one "
+                                                 "stream, give one of them its own [topics.<stream>] topic")
+            reader[topic] = key
 
     def topic(self, key: str) -> str:
         return self.topics[key]
@@ -75,20 +86,34 @@ class TopicMap:
         return None
 
 
+def _default_note(key: str, topic: str) -> str:
+    return " (by default)" if CONTRACT[key].topic == topic else ""
+
+
 DEFAULT_TOPIC_MAP = TopicMap({key: spec.topic for key, spec in CONTRACT.items()})
 
 
 def load_topic_map(path: str | Path) -> TopicMap:
-    """Read a topic-map TOML file; unknown stream keys and fields are errors naming the file."""
-    data = read_toml(path)
+    """Read a topic-map TOML file; anything wrong with it is a ``TopicMapError`` naming the file."""
+    try:
+        data = read_toml(path)
+    except ConfigError as err:
+        raise TopicMapError(path, err.problem) from None
     unknown = sorted(set(data) - {"topics"})
     if unknown:
         raise TopicMapError(path, f"unknown key '{unknown[0]}' (expected [topics.<stream>] tables)")
+    tables = data.get("topics", {})
+    if not isinstance(tables, dict):
+        raise TopicMapError(path, f"'topics' must hold one [topics.<stream>] table per stream, not {tables!r}")
     topics = dict(DEFAULT_TOPIC_MAP.topics)
-    for key, table in data.get("topics", {}).items():
+    for key, table in tables.items():
         if key not in CONTRACT:
             raise TopicMapError(path, f"unknown stream 'topics.{key}' (known: {', '.join(CONTRACT)})")
         if not isinstance(table, dict) or set(table) - {"topic"} or not isinstance(table.get("topic"), str):
             raise TopicMapError(path, f"'topics.{key}' must be a table with one string field 'topic'")
-        topics[key] = table["topic"]
-    return replace(DEFAULT_TOPIC_MAP, topics=topics, source=str(path))
+        topic = table["topic"]
+        if not topic.startswith("/") or any(c.isspace() for c in topic):
+            raise TopicMapError(path, f"'topics.{key}.topic' = '{topic}' is not a ROS 2 topic name as a bag "
+                                      "records it (absolute, e.g. '/ati/ft', without spaces)")
+        topics[key] = topic
+    return TopicMap(topics, source=str(path))

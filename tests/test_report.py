@@ -236,7 +236,7 @@ def test_bad_inputs_are_each_left_out_with_the_reason(hand_run, tmp_path):
     write_episode(bad / "good.mcap", [0.0, 1.0], [1.0, 1.0])
     write_episode(bad / "nowrench.mcap", [0.0, 1.0], [1.0, 1.0], wrench=False)
     cut = write_episode(bad / "cut.mcap", list(np.arange(0, 1.0, 0.01)), [1.0] * 100, flush_interval_s=0.0)
-    cut.write_bytes(cut.read_bytes()[: cut.stat().st_size * 2 // 3])
+    cut.write_bytes(cut.read_bytes()[: cut.stat().st_size // 3])
     (bad / "crashed.mcap.partial").write_bytes(b"")
     out = tmp_path / "report"
     result = CliRunner().invoke(report_main, [str(empty), str(bad), "--out", str(out)])
