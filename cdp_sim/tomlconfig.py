@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import math
 import tomllib
 import types
 import typing
@@ -28,7 +29,7 @@ def read_toml(path: str | Path) -> dict[str, Any]:
 
 
 def dataclass_from_dict(cls: type[T], data: dict[str, Any], source: str, prefix: str = "") -> T:
-    """Build ``cls`` from ``data``; unknown keys, missing fields and wrong types raise ConfigError.
+    """Build ``cls`` from ``data``; unknown keys, missing fields, wrong types and NaN raise ConfigError.
 
     Nested dataclass fields take sub-tables, ``tuple[X, ...]`` fields take arrays (of tables when X
     is a dataclass). Fields with defaults may be omitted.
@@ -75,7 +76,9 @@ def _coerce(hint: Any, value: Any, source: str, key: str) -> Any:
             return None
         return _coerce(args[0], value, source, key)
     if hint is float:
-        if isinstance(value, bool) or not isinstance(value, int | float):
+        # NaN passes every range check a config makes (NaN <= 0 is false), so no config may hold it; infinity is
+        # left to each config, where it can mean "never" (a grasp that never slips).
+        if isinstance(value, bool) or not isinstance(value, int | float) or math.isnan(value):
             raise ConfigError(source, f"field '{key}' must be a number, got {value!r}")
         return float(value)
     if hint is int:

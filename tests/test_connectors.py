@@ -19,7 +19,7 @@ def test_the_papers_six_connectors_ship_in_and_out_of_domain(connector_names):
         spec = load_connector(name)
         assert spec.domain == domain
         assert 0 < spec.clearance_mm <= 0.1
-        assert spec.keys and not spec.is_symmetric_under_half_turn()
+        assert spec.keys and not spec.turns_that_mate()
         assert "approximated" in spec.source
 
 
