@@ -4,5 +4,5 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup_env.sh
-.venv/bin/cdp-study --preset quick
+.venv/bin/cdp-study quick
 cat runs/study_quick/results/tables.md

@@ -9,15 +9,17 @@ from nbclient import NotebookClient
 from safetensors.torch import load_file
 
 from cdp_data.mcap_reader import read_episode
-from cdp_train.study import IN_DOMAIN, PRESETS, STAGES, Study
-from cdp_train.study_results import _final_depth_mm
+from cdp_train.study.config import load_study
+from cdp_train.study.protocol import DAGGER_POLICIES, IN_DOMAIN, STAGES
+from cdp_train.study.runs import final_depth_mm
+from cdp_train.study.stages import Study
 from tests.test_training import TINY
 
 NOTEBOOK = Path(__file__).parents[1] / "notebooks" / "study_results.ipynb"
 
 
 def test_quick_study_runs_every_stage_resumes_and_feeds_the_notebook(tmp_path, monkeypatch):
-    cfg = dataclasses.replace(PRESETS["quick"], out=str(tmp_path / "study"), results=str(tmp_path / "results"),
+    cfg = dataclasses.replace(load_study("quick"), out=str(tmp_path / "study"), results=str(tmp_path / "results"),
                               demos_per_connector=2, eval_episodes=1, finetune_demos=1, max_batches_per_epoch=1,
                               batch_size=4, workers=1, policy_overrides=(*TINY, ("n_action_steps", 1)),
                               checkpoint="best", finetune_replay_demos=1, finetune_frozen=(),
@@ -85,8 +87,8 @@ def test_quick_study_runs_every_stage_resumes_and_feeds_the_notebook(tmp_path, m
         resumed = json.loads((tmp_path / "study" / "dagger" / name / "policy" / "train_config.json").read_text())
         assert resumed["train_on_failures"] and resumed["init"].endswith(f"policies/{name}/best_checkpoint")
     assert set(summary["wall_time_s"]) >= {"demos", "dataset", "train", "eval", "zero_shot", "finetune"}
-    for name in ("tables.md", "table1_overall.csv", "table2_ablation.csv", "table3_zero_shot.csv",
-                 "table4_finetune.csv", "force_ablation.csv", "tactile_ablation.csv", "replanning.csv", "dagger.csv",
+    for name in ("tables.md", "table1_ablation.csv", "table2_overall.csv", "table3_finetune.csv",
+                 "table4_zero_shot.csv", "force_ablation.csv", "tactile_ablation.csv", "replanning.csv", "dagger.csv",
                  "run_info.json",
                  "report/report.html"):
         assert (results / name).is_file(), name
@@ -97,7 +99,7 @@ def test_quick_study_runs_every_stage_resumes_and_feeds_the_notebook(tmp_path, m
     assert all(-15 < float(row.split(",")[-1]) < 15 for row in failures[1:])
     mated = next(e for e in map(read_episode, sorted((tmp_path / "study" / "demos").glob("te_mini_umnl_4_*.mcap")))
                  if e.metadata["outcome"] == "success")
-    assert abs(_final_depth_mm(mated) - 7.0) < 1.0  # TE 4-pos mates 7 mm deep (success: within 0.8 mm of it)
+    assert abs(final_depth_mm(mated) - 7.0) < 1.0  # TE 4-pos mates 7 mm deep (success: within 0.8 mm of it)
     again = []
     Study(cfg, log=again.append).run()
     skipped = [line for line in again if "done already" in line]
@@ -150,3 +152,42 @@ def test_quick_study_runs_every_stage_resumes_and_feeds_the_notebook(tmp_path, m
     assert (results / "figures" / "generalization.png").is_file()
     assert (results / "figures" / "replanning.png").is_file()
     assert (results / "figures" / "dagger.png").is_file()
+
+
+def _started_study(root: Path, stages: dict):
+    """A study directory as a run of the quick study left it: its settings and these stage records."""
+    cfg = dataclasses.replace(load_study("quick"), out=str(root))
+    root.mkdir()
+    config = json.loads(json.dumps(dataclasses.asdict(cfg)))
+    (root / "stages.json").write_text(json.dumps({"config": config, "stages": stages}))
+    return cfg
+
+
+def test_a_dagger_stage_recorded_before_dagger_rounds_runs_again_keeping_its_episodes(tmp_path):
+    one_round = {"rollouts": {"episodes": 3, "successes": 1}, "train": {}, "eval": {"episodes": 6, "successes": 2}}
+    cfg = _started_study(tmp_path / "study", {"eval": {"done": True, "wall_s": 1.0},
+                                              "dagger": {"done": True, "wall_s": 1.0,
+                                                         **{name: one_round for name in DAGGER_POLICIES}}})
+    (tmp_path / "study" / "dagger" / "vision+force" / "rollouts").mkdir(parents=True)
+    lines = []
+    study = Study(cfg, log=lines.append)
+    assert lines == ["[dagger] recorded before DAgger rounds, so it runs again; finished episodes are kept"]
+    assert set(study.state["stages"]) == {"eval"}
+    assert set(json.loads((tmp_path / "study" / "stages.json").read_text())["stages"]) == {"eval"}
+    assert (tmp_path / "study" / "dagger" / "vision+force" / "rollouts").is_dir()
+
+
+def test_a_resumed_study_may_move_its_results_and_change_its_workers_but_no_setting_of_what_it_computes(tmp_path):
+    cfg = _started_study(tmp_path / "study", {"demos": {"done": True, "wall_s": 1.0}})
+    lines = []
+    study = Study(dataclasses.replace(cfg, results=str(tmp_path / "elsewhere"), workers=1), log=lines.append)
+    assert study.state["stages"]["demos"]["done"] and lines == []
+    with pytest.raises(ValueError, match=r"other settings \(demos_per_connector\)"):
+        Study(dataclasses.replace(cfg, demos_per_connector=4))
+
+
+def test_the_results_stage_refuses_a_study_whose_evaluations_are_not_done(tmp_path):
+    cfg = _started_study(tmp_path / "study", {"demos": {"done": True, "wall_s": 1.0}})
+    with pytest.raises(ValueError, match="the results need the eval, zero_shot, finetune stage"):
+        Study(cfg, log=lambda line: None).run(("results",))
+    assert not (tmp_path / "study" / "results").exists()

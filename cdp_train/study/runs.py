@@ -1,0 +1,93 @@
+"""The study's evaluation runs read back: each episode's metrics and Fz trace and, for a failed one, where
+and how far into the socket its plug stopped."""
+
+from __future__ import annotations
+
+import functools
+import math
+from collections import defaultdict
+from collections.abc import Sequence
+from concurrent.futures import Executor
+from pathlib import Path
+
+from cdp_data.metrics import GroupMetrics, Sidecar, summarize
+from cdp_data.report import PHASE_RATE_HZ, EpisodeRecord, format_rate, load_episode
+from cdp_data.segment import UnsegmentableEpisode, segment_episode
+from cdp_sim.connectors import load_connector
+from cdp_sim.errors import ConfigError
+
+
+class EvaluationRuns:
+    """Episode records (metrics, Fz trace) of every evaluation run of the study, read once, in parallel by
+    ``pool`` (a study has thousands of episodes to decode)."""
+
+    def __init__(self, root: Path, pool: Executor):
+        self.root = root
+        self.pool = pool
+        self.records: dict[str, list[EpisodeRecord]] = {}
+        # Failed episodes by (connector, termination, last phase): how deep each one's plug ended (None: unknown).
+        self.failures: dict[str, dict[tuple[str, str, str], list[float | None]]] = {}
+
+    def load(self, label: str, run_dir: Path) -> None:
+        records, failures = [], defaultdict(list)
+        for record, failure, depth in self.pool.map(functools.partial(_read_run_episode, label=label),
+                                                    sorted(run_dir.glob("*.mcap")), chunksize=8):
+            records.append(record)
+            if failure is not None:
+                failures[failure].append(depth)
+        self.records[label] = records
+        self.failures[label] = dict(failures)
+
+    def group(self, label: str, connectors: Sequence[str] | None = None) -> GroupMetrics:
+        chosen = [r.metrics for r in self.records[label] if connectors is None or r.metrics.connector in connectors]
+        return summarize((label,), chosen)
+
+    def rates(self, label: str, connectors: Sequence[str]) -> dict[str, float | None]:
+        """Success rate of a run per connector and over all of them, for summary.json."""
+        return ({c: success_rate(self.group(label, [c])) for c in connectors}
+                | {"overall": success_rate(self.group(label, connectors))})
+
+    def rate_rows(self, labels: Sequence[str], connectors: Sequence[str]) -> list[list[str]]:
+        """Success of each run per connector, then over all of them."""
+        return [[one or "all in-domain", *[format_rate(self.group(label, [one] if one else connectors))
+                                           for label in labels]] for one in [*connectors, None]]
+
+
+def success_rate(g: GroupMetrics) -> float | None:
+    return None if math.isnan(g.success_rate) else round(g.success_rate, 4)
+
+
+def _read_run_episode(path: Path, label: str) -> tuple[EpisodeRecord, tuple[str, str, str] | None, float | None]:
+    """An episode's metrics and Fz trace and, if it failed, (connector, termination, last phase) and how deep
+    the plug ended."""
+    episode, record = load_episode(path, label, Sidecar())
+    m = record.metrics
+    if m.success:
+        return record, None, None
+    return record, (m.connector, m.termination_reason, _last_phase(episode)), final_depth_mm(episode)
+
+
+def _last_phase(episode) -> str:
+    try:
+        phases = segment_episode(episode, PHASE_RATE_HZ).phases
+    except (UnsegmentableEpisode, KeyError):
+        return "approach (no contact)"
+    return next((p for p in reversed(phases) if p not in ("success", "failure")), phases[-1])
+
+
+@functools.cache
+def _mating_depth_mm(connector: str) -> float:
+    return load_connector(connector).mating_depth_mm
+
+
+def final_depth_mm(episode) -> float | None:
+    """How far the plug had entered the socket when the episode ended, from the recorded mated height
+    (sim logs; approximate by the plug's tilt): ~0 on the socket face, the mating depth when mated."""
+    mated = episode.metadata.get("mated_tcp_z_m")
+    if mated is None or "tcp_pose" not in episode.series:
+        return None
+    try:
+        mating_depth_mm = _mating_depth_mm(episode.metadata["connector"])
+    except (ConfigError, KeyError):
+        return None
+    return mating_depth_mm - (float(episode.series["tcp_pose"].values[-1, 2]) - float(mated)) * 1000.0

@@ -1,0 +1,302 @@
+"""The study's pipeline, each stage skipped when already done and itself resumable:
+
+  demos      scripted demonstrations on the in-domain connectors
+  dataset    force-threshold segmentation into shards
+  train      one shared policy per modality set: vision, vision+force, vision+force+tactile
+  eval       closed-loop episodes per connector and policy, seeds disjoint from training
+  zero_shot  vision and ContactDP on the out-of-domain connectors
+  finetune   ContactDP fine-tuned on a few demos of one unseen connector, evaluated again
+  force_ablation  the vision+force policy with its force input zeroed: do its actions and success change?
+  tactile_ablation  ContactDP with its tactile input zeroed (o(t) - o(0) = 0), the same questions
+  replanning  every policy executing the paper's 8 steps of each chunk before re-planning, against the study's
+  dagger     rounds of DAgger: V+F and ContactDP drive, the scripted expert labels, they train on
+  results    the paper's tables with our numbers beside theirs, plots, summary.json
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import platform
+import shutil
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+from cdp_train.study.action_change import action_change_when_zeroed
+from cdp_train.study.config import StudyConfig
+from cdp_train.study.protocol import (
+    ABLATIONS,
+    CONTACTDP,
+    DAGGER_POLICIES,
+    EVAL_SEED,
+    FINETUNE_SEED,
+    IN_DOMAIN,
+    OUT_OF_DOMAIN,
+    PAPER_ACTION_STEPS,
+    POLICIES,
+    SHARD_RATE_HZ,
+    STAGES,
+    dagger_seed,
+    dagger_work,
+)
+from cdp_train.study.tables import write_results
+
+# Settings that only some stages read: changing one reruns those stages from scratch (their directories
+# replaced) instead of refusing to resume the study.
+STAGE_SETTINGS = {"finetune": ("finetune_demos", "finetune_epochs", "finetune_connector", "finetune_lr",
+                               "finetune_replay_demos", "finetune_frozen"),
+                  "dagger": ("dagger_rollouts", "dagger_epochs", "dagger_lr", "dagger_expert_overrides"),
+                  **{stage: ("probe_episodes",) for stage in ("force_ablation", "tactile_ablation", "replanning")}}
+# Settings a stage takes up without redoing its finished work (rounds to add, episodes to evaluate): changing
+# one reruns the stage, keeping its finished rounds and episodes.
+STAGE_EXTENDABLE = {"dagger": ("dagger_rounds", "dagger_interim_eval_episodes")}
+RESULTS_NEED = ("eval", "zero_shot", "finetune")  # the stages whose episodes the paper's tables read
+# Where the study's files go and how many episodes run at once: a resume may change them.
+RUN_SETTINGS = ("out", "results", "workers")
+
+
+class Study:
+    def __init__(self, cfg: StudyConfig, log: Callable[[str], None] = print):
+        self.cfg = cfg
+        self.sim = cfg.sim_config()
+        self.root = Path(cfg.out)
+        self.log = log
+        self.root.mkdir(parents=True, exist_ok=True)
+        self._state_path = self.root / "stages.json"
+        try:
+            self.state = json.loads(self._state_path.read_text()) if self._state_path.is_file() else {}
+        except json.JSONDecodeError as err:
+            raise ValueError(f"{self._state_path}: not valid JSON ({err})") from None
+        self._take_up_settings()
+
+    def _take_up_settings(self) -> None:
+        """Resume under this config: refuse a changed setting that every stage reads; rerun the stages that
+        read only changed settings (from scratch, or keeping their finished work where they can)."""
+        settings = _jsonable(self.cfg)
+        # A setting added since the study was started takes its default.
+        saved = {**_jsonable(StudyConfig()), **self.state["config"]} if "config" in self.state else settings
+        changed = {field for field, value in settings.items() if saved[field] != value} - set(RUN_SETTINGS)
+        stale = [stage for stage, fields in STAGE_SETTINGS.items() if changed & set(fields)]
+        regrown = [stage for stage, fields in STAGE_EXTENDABLE.items() if changed & set(fields) and stage not in stale]
+        if changed - {field for stage in stale for field in STAGE_SETTINGS[stage]} - {
+                field for fields in STAGE_EXTENDABLE.values() for field in fields}:
+            raise ValueError(f"{self._state_path}: this study was started with other settings "
+                             f"({', '.join(sorted(changed))}); use another --out")
+        self.state["config"] = settings
+        for stage in stale:
+            self.log(f"[{stage}] its settings changed, so it runs again")
+            shutil.rmtree(self.root / stage, ignore_errors=True)
+            self.state.get("stages", {}).pop(stage, None)
+        for stage in regrown:
+            self.log(f"[{stage}] its rounds changed, so it runs again; finished rounds and episodes are kept")
+            self.state.get("stages", {}).pop(stage, None)
+        dagger = self.state.get("stages", {}).get("dagger", {})
+        unrounded = any("rounds" not in dagger[name] for name in DAGGER_POLICIES if name in dagger)
+        if unrounded:  # its one round lies where round 1 does now
+            self.log("[dagger] recorded before DAgger rounds, so it runs again; finished episodes are kept")
+            self.state["stages"].pop("dagger")
+        if stale or regrown or unrounded:
+            self._save()
+
+    # ---------------------------------------------------------------- bookkeeping
+    def _done(self, stage: str) -> bool:
+        return self.state.get("stages", {}).get(stage, {}).get("done", False)
+
+    def _mark(self, stage: str, wall_s: float, **facts) -> None:
+        self.state.setdefault("stages", {})[stage] = {"done": True, "wall_s": round(wall_s, 1), **facts}
+        self._save()
+
+    def _save(self) -> None:
+        tmp = self._state_path.with_name("stages.json.tmp")
+        tmp.write_text(json.dumps(self.state, indent=1))
+        os.replace(tmp, self._state_path)
+
+    def run(self, stages: tuple[str, ...] = STAGES) -> dict:
+        for stage in stages:
+            if self._done(stage) and stage != "results":  # results are cheap and always rewritten
+                self.log(f"[{stage}] done already ({self.state['stages'][stage]['wall_s']} s), skipped")
+                continue
+            self.log(f"[{stage}] running")
+            start = time.perf_counter()
+            facts = getattr(self, f"stage_{stage}")() or {}
+            self._mark(stage, time.perf_counter() - start, **facts)
+            self.log(f"[{stage}] finished in {time.perf_counter() - start:.0f} s")
+        return self.state
+
+    # ---------------------------------------------------------------- stages
+    def _collect(self, out: Path, connectors, episodes: int, seed: int, controller: str) -> dict:
+        from cdp_data.collect import RunIndex, pending_jobs, plan_jobs, run_jobs
+
+        out.mkdir(parents=True, exist_ok=True)
+        index = RunIndex(out)
+        todo, _ = pending_jobs(plan_jobs(list(connectors), episodes, seed, controller), out, index, self.sim)
+        start = time.perf_counter()
+        for n, _row in enumerate(run_jobs(todo, out, self.sim, self.cfg.workers, index.add), 1):
+            if n % 10 == 0 or n == len(todo):
+                eta = (time.perf_counter() - start) / n * (len(todo) - n)
+                self.log(f"  {out.relative_to(self.root)}: {n}/{len(todo)} episodes, ETA {eta:.0f} s")
+        rows = list(index.rows.values())
+        return {"episodes": len(rows), "successes": sum(r["success"] for r in rows)}
+
+    def stage_demos(self) -> dict:
+        return self._collect(self.root / "demos", IN_DOMAIN, self.cfg.demos_per_connector, self.cfg.seed,
+                             self.cfg.demonstrator)
+
+    def _segment(self, files: list[Path], dataset: Path) -> dict:
+        from cdp_data.segment_cli import segment_into
+        from cdp_data.shards import TACTILE, WRIST, ShardWriter
+
+        summary = segment_into(ShardWriter(dataset, SHARD_RATE_HZ, [WRIST, *TACTILE]), files, check=True)
+        agree = sum(c.agrees for c in summary.checks)
+        return {"episodes": summary.added + summary.already, "skipped": summary.skipped,
+                "boundary_agreement": f"{agree}/{len(summary.checks)}"}
+
+    def stage_dataset(self) -> dict:
+        return self._segment(sorted((self.root / "demos").glob("*.mcap")), self.root / "dataset")
+
+    def _extend_dataset(self, base: Path, files: list[Path], dataset: Path) -> dict:
+        """The ``base`` dataset and ``files`` in ``dataset``: the base's shards are linked (the writer never
+        changes a written shard, it adds new ones), only ``files`` are segmented."""
+        if not dataset.is_dir():
+            staging = dataset.with_name(f".{dataset.name}.staging")
+            shutil.rmtree(staging, ignore_errors=True)
+            shutil.copytree(base, staging, copy_function=os.link)
+            staging.rename(dataset)
+        return self._segment(files, dataset)
+
+    def _train(self, name: str, modalities, dataset: Path, out: Path, epochs: int, init: str | None = None,
+               lr: float | None = None, frozen: tuple[str, ...] = (), train_on_failures: bool = False) -> dict:
+        from cdp_train.train import BatchEta, TrainConfig, train
+
+        start, eta = time.perf_counter(), BatchEta()
+
+        def progress(done: int, total: int, message: str) -> None:
+            seconds_left = eta(done, total)
+            if done % 50 == 0 or done == total:
+                self.log(f"  {name}: {message}, batch {done}/{total}, ETA {seconds_left:.0f} s")
+
+        cfg = TrainConfig(dataset=str(dataset), out=str(out), modalities=tuple(modalities),
+                          preset=self.cfg.policy_preset, epochs=epochs, batch_size=self.cfg.batch_size,
+                          seed=self.cfg.seed, init=init, max_batches_per_epoch=self.cfg.max_batches_per_epoch,
+                          policy_overrides=() if init else self.cfg.policy_overrides_for(modalities), lr=lr,
+                          frozen=frozen, train_on_failures=train_on_failures)
+        summary = train(cfg, progress)
+        return {"final_train_loss": summary["final_train_loss"], "final_val_loss": summary["final_val_loss"],
+                "steps": summary["steps"], "wall_s": round(time.perf_counter() - start, 1)}
+
+    def stage_train(self) -> dict:
+        return {name: self._train(name, modalities, self.root / "dataset", self.root / "policies" / name,
+                                  self.cfg.epochs) for name, modalities in POLICIES.items()}
+
+    def _weights(self, run: Path) -> Path:
+        """The checkpoint of a training run that the study evaluates and fine-tunes from."""
+        from cdp_train.train import BEST_CHECKPOINT
+
+        if self.cfg.checkpoint == "best":
+            if (run / BEST_CHECKPOINT).is_dir():
+                return run / BEST_CHECKPOINT
+            self.log(f"  {run}: no validation split, so no best checkpoint; using the last epoch's")
+        return run / "checkpoint"
+
+    def _evaluate(self, run: Path, out: Path, connectors, episodes: int | None = None, options: str = "") -> dict:
+        """Closed-loop episodes of a training run's policy on the evaluation seeds (``options``: the policy
+        controller's, e.g. "zero=force")."""
+        return self._collect(out, connectors, episodes or self.cfg.eval_episodes, EVAL_SEED,
+                             f"policy:{self._weights(run)}" + (f"?{options}" if options else ""))
+
+    def stage_eval(self) -> dict:
+        return {name: self._evaluate(self.root / "policies" / name, self.root / "eval" / name, IN_DOMAIN)
+                for name in POLICIES}
+
+    def stage_zero_shot(self) -> dict:
+        return {name: self._evaluate(self.root / "policies" / name, self.root / "zero_shot" / name, OUT_OF_DOMAIN)
+                for name in ("vision", CONTACTDP)}
+
+    def stage_finetune(self) -> dict:
+        connector = self.cfg.finetune_connector
+        demos = self.root / "finetune" / "demos"
+        self._collect(demos, (connector,), self.cfg.finetune_demos, FINETUNE_SEED, self.cfg.demonstrator)
+        replayed = [path for c in IN_DOMAIN
+                    for path in sorted((self.root / "demos").glob(f"{c}_s*.mcap"))[:self.cfg.finetune_replay_demos]]
+        self._segment(sorted(demos.glob("*.mcap")) + replayed, self.root / "finetune" / "dataset")
+        trained = self._train("finetune", POLICIES[CONTACTDP], self.root / "finetune" / "dataset",
+                              self.root / "finetune" / "policy", self.cfg.finetune_epochs,
+                              init=str(self._weights(self.root / "policies" / CONTACTDP)),
+                              lr=self.cfg.finetune_lr, frozen=self.cfg.finetune_frozen)
+        evaluated = self._evaluate(self.root / "finetune" / "policy", self.root / "finetune" / "eval", (connector,))
+        return {"train": trained, "eval": evaluated}
+
+    def _input_ablation(self, stage: str) -> dict:
+        name, zeroed = ABLATIONS[stage]
+        run = self.root / "policies" / name
+        evaluated = self._evaluate(run, self.root / "ablation" / f"{name}_zero_{zeroed}", IN_DOMAIN,
+                                   self.cfg.episodes_per_probe, f"zero={zeroed}")
+        return {"eval": evaluated,
+                "action_change": action_change_when_zeroed(self._weights(run), self.root / "dataset", zeroed)}
+
+    def stage_force_ablation(self) -> dict:
+        return self._input_ablation("force_ablation")
+
+    def stage_tactile_ablation(self) -> dict:
+        return self._input_ablation("tactile_ablation")
+
+    def stage_replanning(self) -> dict:
+        if self.cfg.action_steps == PAPER_ACTION_STEPS:
+            self.log(f"  the study's policies already execute {PAPER_ACTION_STEPS} steps per chunk: nothing to compare")
+            return {}
+        return {name: self._evaluate(self.root / "policies" / name, self.root / "replanning" / name, IN_DOMAIN,
+                                     self.cfg.episodes_per_probe, f"action_steps={PAPER_ACTION_STEPS}")
+                for name in POLICIES}
+
+    def stage_dagger(self) -> dict:
+        if not self.cfg.dagger_rollouts:
+            self.log("  dagger_rollouts is 0: no DAgger round")
+            return {}
+        expert = "&".join(f"expert={option}" for option in [*self.cfg.expert_options,
+                                                             *self.cfg.dagger_expert_overrides])
+        facts = {}
+        for name in DAGGER_POLICIES:
+            weights, dataset, rounds = self._weights(self.root / "policies" / name), self.root / "dataset", []
+            for round_ in range(1, self.cfg.dagger_rounds + 1):
+                work = dagger_work(self.root, name, round_)
+                rollouts = self._collect(work / "rollouts", IN_DOMAIN, self.cfg.dagger_rollouts, dagger_seed(round_),
+                                         f"dagger:{weights}" + (f"?{expert}" if expert else ""))
+                self._extend_dataset(dataset, sorted((work / "rollouts").glob("*.mcap")), work / "dataset")
+                trained = self._train(f"dagger {name} round {round_}", POLICIES[name], work / "dataset",
+                                      work / "policy", self.cfg.dagger_epochs, init=str(weights),
+                                      lr=self.cfg.dagger_lr, train_on_failures=True)
+                evaluated = self._evaluate(work / "policy", work / "eval", IN_DOMAIN,
+                                           self.cfg.dagger_eval_episodes(round_))
+                rounds.append({"rollouts": rollouts, "train": trained, "eval": evaluated})
+                weights, dataset = self._weights(work / "policy"), work / "dataset"
+            facts[name] = {"rounds": rounds}
+        return facts
+
+    def stage_results(self) -> dict:
+        done = self.state.get("stages", {})
+        missing = [stage for stage in RESULTS_NEED if not self._done(stage)]
+        if missing:
+            raise ValueError(f"{self.root}: the results need the {', '.join(missing)} stage(s) done first")
+        wall = {stage: done[stage]["wall_s"] for stage in STAGES if stage in done and stage != "results"}
+        write_results(self.root, Path(self.cfg.results), self.cfg, wall, _environment(), self.log,
+                      state_facts=done)
+        return {}
+
+
+def _jsonable(cfg: StudyConfig) -> dict:
+    return json.loads(json.dumps(dataclasses.asdict(cfg)))
+
+
+def _environment() -> dict:
+    import mujoco
+    import torch
+
+    import cdp_data
+
+    return {"command": " ".join(["cdp-study", *sys.argv[1:]]) if sys.argv else "cdp-study",
+            "python": platform.python_version(), "machine": f"{platform.machine()}, {os.cpu_count()} CPU cores",
+            "platform": platform.platform(), "contactdp": cdp_data.__version__, "torch": torch.__version__,
+            "mujoco": mujoco.__version__}
