@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from cdp_sim.config import SimConfig
-from cdp_sim.connectors import ConnectorSpec
+from cdp_sim.connectors import GRIP_RIB_WIDTH_MM, ConnectorSpec
 
 MM = 1e-3
 
@@ -100,7 +100,7 @@ class _SocketBuilder:
         self.c = spec.clearance_mm * MM
         self.ch = spec.chamfer_mm * MM
         self.depth = spec.mating_depth_mm * MM + FLOOR_GAP_M
-        self.t = max(2.0 * MM, max(k.depth_mm for k in spec.keys) * MM + self.c + 1.0 * MM)
+        self.t = spec.socket_wall_mm * MM
         self.half_x = spec.housing_width_mm * MM / 2 + self.c  # cavity half extents
         self.half_y = spec.housing_depth_mm * MM / 2 + self.c
 
@@ -174,7 +174,7 @@ def _plug_geoms(spec: ConnectorSpec) -> list[str]:
     md, rgba = spec.mating_depth_mm * MM, spec.housing_rgba
     geoms = [_box("plug_housing", (0, 0, H / 2), (W / 2, D / 2, H / 2), rgba, PLUG_BITS, PLUG_GROUP, "plug")]
     # Keys start above the chamfer so the housing is guided into the cavity before a key meets its slot.
-    key_z0 = spec.chamfer_mm * MM + 0.5 * MM
+    key_z0 = spec.key_bottom_mm * MM
     for i, k in enumerate(spec.keys):
         kw, kd, off = k.width_mm * MM, k.depth_mm * MM, k.offset_mm * MM
         hz, cz = (md - key_z0) / 2, (md + key_z0) / 2
@@ -184,12 +184,12 @@ def _plug_geoms(spec: ConnectorSpec) -> list[str]:
         else:
             centre, half = (off, sign * (D / 2 + kd / 2), cz), (kw / 2, kd / 2, hz)
         geoms.append(_box(f"plug_key_{i}", centre, half, rgba, PLUG_BITS, PLUG_GROUP, "plug"))
-    # Grip ribs: 0.8 mm wide, 0.25 mm proud, on both pad faces above the mating length.
-    rib_z0 = md + 1.5 * MM
+    # Grip ribs: 0.25 mm proud, on both pad faces above the mating length.
+    rib_z0, rib_half_w = md + 1.5 * MM, GRIP_RIB_WIDTH_MM / 2 * MM
     for i, x in enumerate(spec.grip_ribs_mm):
         for side, sign in (("l", 1.0), ("r", -1.0)):
             geoms.append(_box(f"plug_rib_{side}{i}", (x * MM, sign * (D / 2 + 0.125 * MM), (rib_z0 + H) / 2),
-                              (0.4 * MM, 0.125 * MM, (H - rib_z0) / 2), rgba, VISUAL_BITS, PLUG_GROUP))
+                              (rib_half_w, 0.125 * MM, (H - rib_z0) / 2), rgba, VISUAL_BITS, PLUG_GROUP))
     return geoms
 
 
