@@ -3,17 +3,29 @@
 from pathlib import Path
 
 
-class EpisodeFileError(ValueError):
+class FileProblem(ValueError):
+    """A file (or directory) and what is wrong with it; survives pickling, so a worker process can raise it."""
+
+    def __init__(self, path: str | Path, problem: str):
+        self.path = str(path)
+        self.problem = problem
+        super().__init__(f"{path}: {problem}")
+
+    def __reduce__(self):
+        return type(self), (self.path, self.problem)
+
+
+class EpisodeFileError(FileProblem):
     """An episode file cannot be read as asked (corrupt, truncated beyond use, missing topic, bad values)."""
 
-    def __init__(self, path: str | Path, problem: str):
-        self.path = str(path)
-        self.problem = problem
-        super().__init__(f"{path}: {problem}")
+
+class TopicMapError(FileProblem):
+    """A topic-map file is invalid."""
 
 
-class TopicMapError(ValueError):
-    def __init__(self, path: str | Path, problem: str):
-        self.path = str(path)
-        self.problem = problem
-        super().__init__(f"{path}: {problem}")
+class DatasetError(FileProblem):
+    """A dataset directory cannot be read or written as asked."""
+
+
+class IncompatibleEpisode(ValueError):
+    """The episode does not fit the dataset it is added to; ``str`` is the one-line reason."""

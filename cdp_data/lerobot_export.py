@@ -32,16 +32,10 @@ import cv2
 import numpy as np
 import pandas as pd
 
+from cdp_data.errors import DatasetError, IncompatibleEpisode
 from cdp_data.mcap_reader import Episode
 from cdp_data.segment import Segmentation
-from cdp_data.shards import (
-    IMAGE_SOURCES,
-    DatasetError,
-    IncompatibleEpisode,
-    episode_columns,
-    image_shape,
-    shape_mismatch,
-)
+from cdp_data.shards import IMAGE_SOURCES, episode_columns, image_shape, shape_mismatch
 
 CODEBASE_VERSION = "v3.0"
 MARKER = "contactdp"

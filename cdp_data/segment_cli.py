@@ -9,10 +9,10 @@ from pathlib import Path
 
 import click
 
-from cdp_data.errors import EpisodeFileError, TopicMapError
+from cdp_data.errors import DatasetError, EpisodeFileError, IncompatibleEpisode, TopicMapError
 from cdp_data.mcap_reader import read_episode
 from cdp_data.segment import SegmentConfig, UnsegmentableEpisode, check_against_demonstrator, segment_episode
-from cdp_data.shards import TACTILE, WRIST, DatasetError, IncompatibleEpisode, ShardWriter
+from cdp_data.shards import TACTILE, WRIST, ShardWriter
 from cdp_data.topics import DEFAULT_TOPIC_MAP, load_topic_map
 from cdp_sim.errors import ConfigError
 from cdp_sim.tomlconfig import dataclass_from_dict, read_toml

@@ -29,6 +29,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from cdp_data.errors import DatasetError, IncompatibleEpisode
 from cdp_data.mcap_reader import Episode, SynchronizedSteps
 from cdp_data.segment import Segmentation
 
@@ -41,19 +42,6 @@ PLUG_IN_HAND = "privileged.plug_in_hand"
 IMAGE_SOURCES = {WRIST: ("wrist_image", "jpeg"), TACTILE[0]: ("tactile_left_image", "png"),
                  TACTILE[1]: ("tactile_right_image", "png")}
 ROW_GROUP_ROWS = 256
-
-
-class DatasetError(ValueError):
-    """A dataset directory cannot be written as asked; ``str`` is "<path>: <problem>"."""
-
-    def __init__(self, path: str | Path, problem: str):
-        self.path = str(path)
-        self.problem = problem
-        super().__init__(f"{path}: {problem}")
-
-
-class IncompatibleEpisode(ValueError):
-    """The episode does not fit the dataset it is added to; ``str`` is the one-line reason."""
 
 
 def vector_features(plug_in_hand: bool) -> dict[str, int]:

@@ -8,3 +8,6 @@ class ConfigError(ValueError):
         self.source = source
         self.problem = problem
         super().__init__(f"{source}: {problem}")
+
+    def __reduce__(self):  # rebuilt from both fields, so a worker process can raise it
+        return type(self), (self.source, self.problem)

@@ -295,3 +295,15 @@ def test_a_file_cut_inside_a_chunk_says_what_was_lost_and_the_report_leaves_it_o
     assert f"left out {cut}: {episode.recovery}; an episode cut short would bias the metrics" in stdout
     result = CliRunner().invoke(inspect_main, [str(cut)])
     assert f"  warning: {episode.recovery}" in result.stdout
+
+
+def test_file_errors_survive_the_trip_from_a_worker_process():
+    import pickle
+
+    from cdp_data.errors import DatasetError
+    from cdp_sim.errors import ConfigError
+
+    for err in (EpisodeFileError("a.mcap", "truncated"), TopicMapError("m.toml", "bad"),
+                DatasetError("ds", "not ours"), ConfigError("c.toml", "field 'x' must be a number")):
+        back = pickle.loads(pickle.dumps(err))
+        assert type(back) is type(err) and str(back) == str(err)
