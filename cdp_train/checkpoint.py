@@ -93,7 +93,9 @@ def _read_json(path: Path) -> dict[str, Any]:
     return data
 
 
-def _read_tensors(path: Path) -> dict[str, Tensor]:
+def read_tensors(path: Path | str) -> dict[str, Tensor]:
+    """The tensors of a safetensors file; CheckpointError when it is missing or damaged."""
+    path = Path(path)
     if not path.is_file():
         raise CheckpointError(path, "missing")
     try:
@@ -154,18 +156,26 @@ def load_policy(directory: Path | str, *, config: PolicyConfig | None = None,
     stats = _read_json(root / STATS_FILE)
     try:
         policy = DiffusionPolicy(ckpt_config, stats)
-    except ValueError as e:
+    except (ValueError, TypeError, KeyError) as e:  # stats of the wrong shape or kind
         raise CheckpointError(root / STATS_FILE, str(e)) from None
     model_path = root / MODEL_FILE
-    state = _read_tensors(model_path)
+    state = read_tensors(model_path)
     _check_state_dict(model_path, state, policy.state_dict())
     policy.load_state_dict(state)
     if use_ema and (root / EMA_FILE).is_file():
         ema_path = root / EMA_FILE
-        ema_state = _read_tensors(ema_path)
+        ema_state = read_tensors(ema_path)
         _check_state_dict(ema_path, ema_state, dict(policy.named_parameters()))
         policy.load_state_dict(ema_state, strict=False)
     return policy.to(device).eval()
+
+
+def load_weights(directory: Path | str, policy: DiffusionPolicy) -> None:
+    """Load a checkpoint's (non-EMA) weights into `policy`, which must have the same tensors (for resuming)."""
+    path = Path(directory) / MODEL_FILE
+    state = read_tensors(path)
+    _check_state_dict(path, state, policy.state_dict())
+    policy.load_state_dict(state)
 
 
 def load_ema(directory: Path | str, policy: DiffusionPolicy) -> EMAModel:
@@ -175,7 +185,7 @@ def load_ema(directory: Path | str, policy: DiffusionPolicy) -> EMAModel:
     if ckpt_config != policy.config:
         raise CheckpointConfigMismatch(root / CONFIG_FILE, _describe_diff(ckpt_config.diff(policy.config)))
     path = root / EMA_FILE
-    state = _read_tensors(path)
+    state = read_tensors(path)
     params = dict(policy.named_parameters())
     _check_state_dict(path, state, params)
     ema = make_ema(policy)
@@ -208,7 +218,7 @@ def read_state_dict(path: Path | str) -> dict[str, Tensor]:
     if not path.is_file():
         raise BackboneWeightsError(path, "missing")
     if path.suffix == ".safetensors":
-        return _read_tensors(path)
+        return read_tensors(path)
     try:
         state = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:  # torch raises UnpicklingError, RuntimeError, EOFError... for foreign files

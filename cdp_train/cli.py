@@ -11,13 +11,14 @@ from pathlib import Path
 
 import click
 
+from cdp_data.dataset import DatasetError
 from cdp_train.checkpoint import CheckpointError
-from cdp_train.configuration import MODALITIES, PRESETS, PolicyConfig, PolicyConfigError
-from cdp_train.train import BatchEta, TrainConfig, TrainingError, train
+from cdp_train.configuration import MODALITIES, PRESETS, PolicyConfig, PolicyConfigError, checked_value
+from cdp_train.train import BatchEta, TrainConfig, TrainingError, run_exists, train
 
 
 def _fail(message: str) -> None:
-    click.echo(f"cdp-train: error: {message}", err=True)
+    click.echo(f"cdp-train: error: {' '.join(message.split())}", err=True)
     sys.exit(2)
 
 
@@ -69,8 +70,10 @@ def main(dataset: Path, modalities: str, preset: str, epochs: int, batch_size: i
          connectors: str | None, workers: int, max_batches: int | None, settings: tuple[str, ...],
          lr: float | None, frozen: tuple[str, ...], train_on_failures: bool) -> None:
     """Train a diffusion policy; launch with torchrun for several ranks (DDP, gloo on CPU, NCCL on GPU)."""
-    if (out / "train_state" / "progress.json").exists() and not resume:
+    if run_exists(out) and not resume:
         _fail(f"{out} already holds a run; pass --resume to continue it or choose another --out")
+    if resume and not run_exists(out):
+        _fail(f"{out}: no run to resume (no train_config.json); leave out --resume to start one")
     init_dir = init / "checkpoint" if init is not None and (init / "checkpoint").is_dir() else init
     cfg = TrainConfig(
         dataset=str(dataset), out=str(out), modalities=tuple(m.strip() for m in modalities.split(",") if m.strip()),
@@ -82,8 +85,10 @@ def main(dataset: Path, modalities: str, preset: str, epochs: int, batch_size: i
         train_on_failures=train_on_failures)
     try:
         summary = train(cfg, progress=_Progress())
-    except (TrainingError, CheckpointError, PolicyConfigError) as err:
+    except (TrainingError, CheckpointError, PolicyConfigError, DatasetError) as err:
         _fail(str(err))
+    except OSError as err:  # e.g. a full disk while saving: the last committed epoch stays whole
+        _fail(f"{err.filename}: {err.strerror}" if err.filename else str(err))
     if int(os.environ.get("RANK", "0")) == 0:
         click.echo(f"{summary['modalities']}: {summary['epochs']} epochs, {summary['steps']} steps on "
                    f"{summary['windows']} windows ({summary['train_episodes']} episodes, "
@@ -100,7 +105,10 @@ def _policy_setting(text: str) -> tuple[str, object]:
         parsed = json.loads(value)
     except json.JSONDecodeError:
         parsed = value  # a bare word: a string field such as prediction_type=sample
-    return name, parsed  # PolicyConfig turns JSON lists into its tuples
+    try:
+        return name, checked_value(name, parsed)
+    except PolicyConfigError as err:
+        _fail(f"--set {text}: {err}")
 
 
 if __name__ == "__main__":

@@ -8,22 +8,81 @@ describe the dataset; a preset gives the model sizes and can be overridden field
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import json
+import math
+import typing
 from dataclasses import dataclass, field, fields
-from typing import Any, ClassVar, Literal
+from typing import Any, Literal
 
 MODALITIES = frozenset({"vision", "force", "tactile", "state"})
 WRENCH_DIM = 6  # (fx, fy, fz) in N, (tx, ty, tz) in N·m
 TIMESTEP_SPACINGS = ("linspace", "leading", "trailing")
 PREDICTION_TYPES = ("epsilon", "sample")  # what the denoiser regresses: the added noise, or the clean actions
 PRESETS = ("paper", "cpu")
+BETA_SCHEDULES = ("linear", "scaled_linear", "squaredcos_cap_v2")  # the ones both DDPM and DDIM schedulers take
+# Integer fields for which 0 means "none"; every other integer (also inside tuples) is a size or count >= 1.
+ZERO_ALLOWED = frozenset({"wrench_window", "state_dim", "ema_update_after_step", "lr_warmup_steps"})
 
 Normalization = Literal["mean_std", "min_max"]
 
 
 class PolicyConfigError(ValueError):
     """A `PolicyConfig` field is out of range or inconsistent with another field."""
+
+
+@functools.cache
+def _field_types() -> dict[str, Any]:
+    return typing.get_type_hints(PolicyConfig)
+
+
+def checked_value(name: str, value: Any) -> Any:
+    """`value` in the canonical form of PolicyConfig field `name`'s type; PolicyConfigError naming the field and
+    the type expected when it does not have that type (JSON lists for tuples and sets, ints for floats)."""
+    kind, at_least = _field_types()[name], 0 if name in ZERO_ALLOWED else 1
+    converted = _as_type(kind, value, at_least)
+    if converted is None:
+        raise PolicyConfigError(f"{name} must be {_describe(kind, at_least)}, got {value!r}")
+    return converted
+
+
+def _as_type(kind: Any, value: Any, at_least: int) -> Any:
+    """`value` converted to `kind`, or None when it is not one."""
+    origin, args = typing.get_origin(kind), typing.get_args(kind)
+    if kind is bool:
+        return value if isinstance(value, bool) else None
+    if kind is int:
+        return value if isinstance(value, int) and not isinstance(value, bool) and value >= at_least else None
+    if kind is float:
+        number = isinstance(value, int | float) and not isinstance(value, bool)
+        return float(value) if number and math.isfinite(value) else None
+    if kind is str:
+        return value if isinstance(value, str) else None
+    if origin is Literal:
+        return value if value in args else None
+    if origin in (tuple, frozenset):
+        if not isinstance(value, list | tuple | set | frozenset):
+            return None
+        items = list(value)
+        kinds = [args[0]] * len(items) if origin is frozenset or args[-1] is Ellipsis else list(args)
+        if len(kinds) != len(items):
+            return None
+        converted = [_as_type(k, v, at_least=1) for k, v in zip(kinds, items, strict=True)]
+        return None if any(c is None for c in converted) else origin(converted)
+    raise TypeError(f"no check for type {kind}")
+
+
+def _describe(kind: Any, at_least: int = 1, plural: bool = False) -> str:
+    origin, args = typing.get_origin(kind), typing.get_args(kind)
+    if origin is Literal:
+        return f"one of {args}"
+    if origin in (tuple, frozenset):
+        count = f"{len(args)} " if origin is tuple and args[-1] is not Ellipsis else ""
+        return f"a list of {count}{_describe(args[0], plural=True)}"
+    names = {bool: ("true or false", "booleans"), int: (f"an integer >= {at_least}", "integers >= 1"),
+             float: ("a finite number", "finite numbers"), str: ("a string", "strings")}
+    return names[kind][plural]
 
 
 @dataclass(frozen=True)
@@ -116,16 +175,10 @@ class PolicyConfig:
     adam_eps: float = 1e-8
     lr_warmup_steps: int = 500
 
-    _TUPLE_FIELDS: ClassVar[tuple[str, ...]] = (
-        "wrist_image_shape", "wrist_crop_shape", "tactile_image_shape", "tactile_fingers", "force_mlp_dims",
-        "state_mlp_dims", "unet_down_dims", "adam_betas",
-    )
-
     def __post_init__(self) -> None:
-        # Accept lists/sets (from JSON or callers) and store the canonical immutable form.
-        object.__setattr__(self, "modalities", frozenset(self.modalities))
-        for name in self._TUPLE_FIELDS:
-            object.__setattr__(self, name, tuple(getattr(self, name)))
+        # Lists/sets (from JSON or callers) become the canonical tuples/frozensets, ints in float fields floats.
+        for f in fields(self):
+            object.__setattr__(self, f.name, checked_value(f.name, getattr(self, f.name)))
         self._validate()
 
     def _validate(self) -> None:
@@ -154,7 +207,6 @@ class PolicyConfig:
              "tactile_fingers must be distinct names")
         need(self.tactile_group_channels >= 1 and self.tactile_width % self.tactile_group_channels == 0,
              "tactile_width must be a multiple of tactile_group_channels")
-        need(self.wrench_window >= 0, "wrench_window must be >= 0")
         need(min(self.wrench_augment_std, self.tactile_augment_std) >= 0, "augmentation noise must be >= 0")
         need(0.0 <= self.tactile_dropout < 1.0, "tactile_dropout must be in [0, 1)")
         need(self.tactile_pose_loss_weight >= 0, "tactile_pose_loss_weight must be >= 0")
@@ -163,8 +215,6 @@ class PolicyConfig:
         need(len(self.force_mlp_dims) >= 1 and min(self.force_mlp_dims) >= 1, "force_mlp_dims must be positive")
         need(len(self.state_mlp_dims) >= 1 and min(self.state_mlp_dims) >= 1, "state_mlp_dims must be positive")
         need("state" not in self.modalities or self.state_dim >= 1, "modality 'state' needs state_dim >= 1")
-        for name in ("wrench_normalization", "state_normalization"):
-            need(getattr(self, name) in ("mean_std", "min_max"), f"{name} must be 'mean_std' or 'min_max'")
         levels = len(self.unet_down_dims)
         need(levels >= 1 and all(d % self.unet_n_groups == 0 for d in self.unet_down_dims),
              f"unet_down_dims must be multiples of unet_n_groups ({self.unet_n_groups})")
@@ -175,10 +225,18 @@ class PolicyConfig:
              "diffusion_step_embed_dim must be even and >= 4")
         need(1 <= self.num_inference_steps <= self.num_train_timesteps,
              "num_inference_steps must be in 1..num_train_timesteps")
+        need(self.beta_schedule in BETA_SCHEDULES, f"beta_schedule must be one of {BETA_SCHEDULES}")
+        need(0.0 < self.beta_start < self.beta_end < 1.0, "beta_start and beta_end must be 0 < beta_start < "
+                                                           "beta_end < 1")
+        need(self.clip_sample_range > 0, "clip_sample_range must be > 0")
         need(self.timestep_spacing in TIMESTEP_SPACINGS, f"timestep_spacing must be one of {TIMESTEP_SPACINGS}")
         need(self.prediction_type in PREDICTION_TYPES, f"prediction_type must be one of {PREDICTION_TYPES}")
         need(0.0 < self.ema_max_decay < 1.0, "ema_max_decay must be in (0, 1)")
-        need(self.lr > 0 and self.weight_decay >= 0 and self.lr_warmup_steps >= 0, "bad optimizer settings")
+        need(self.ema_power > 0 and self.ema_inv_gamma > 0, "ema_power and ema_inv_gamma must be > 0")
+        need(self.lr > 0, "lr must be > 0")
+        need(self.weight_decay >= 0, "weight_decay must be >= 0")
+        need(all(0.0 <= b < 1.0 for b in self.adam_betas), "adam_betas must be in [0, 1)")
+        need(self.adam_eps > 0, "adam_eps must be > 0")
 
     # ---- derived -------------------------------------------------------------------------------------------
 
@@ -251,6 +309,9 @@ class PolicyConfig:
         """'paper': ViT-B/16 at 224, full ResNet-18, U-Net 256/512/1024 (a GPU). 'cpu': sized for 2 CPU cores."""
         if name not in _PRESETS:
             raise PolicyConfigError(f"unknown preset {name!r}; choose from {PRESETS}")
+        unknown = sorted(set(overrides) - {f.name for f in fields(cls)})
+        if unknown:
+            raise PolicyConfigError(f"unknown PolicyConfig fields {unknown}")
         return dataclasses.replace(_PRESETS[name], **overrides)
 
 
@@ -280,3 +341,4 @@ _PRESETS: dict[str, PolicyConfig] = {
 
 def preset(name: str, **overrides: Any) -> PolicyConfig:
     return PolicyConfig.preset(name, **overrides)
+

@@ -39,9 +39,14 @@ class PolicyController:
     def __init__(self, policy: DiffusionPolicy, checkpoint: str = "", seed: int = 0,
                  zeroed: frozenset[str] = frozenset(), action_steps: int | None = None):
         self.policy = policy.eval()
-        # Inputs replaced by zeros, for ablations: "force" (no wrench), "tactile" (no pad change).
-        self.zeroed = zeroed
         self.config = policy.config
+        # Inputs replaced by zeros, for ablations: "force" (no wrench), "tactile" (no pad change).
+        unread = sorted(zeroed - self.config.modalities)
+        if unread:
+            which = f"the policy in {checkpoint}" if checkpoint else "the policy"
+            raise ValueError(f"zero={','.join(unread)}: {which} was trained without {' and '.join(unread)} "
+                             f"(modalities {self.config.modality_label}), so zeroing it would change nothing")
+        self.zeroed = zeroed
         # Steps executed per chunk before re-planning; fewer reacts sooner to contact.
         self.action_steps = self.config.n_action_steps if action_steps is None else action_steps
         if not 1 <= self.action_steps <= self.config.max_action_steps:

@@ -2,9 +2,13 @@
 episodes, a checkpoint per epoch, exact resume, and data-parallel ranks through ``torchrun``.
 
 A run directory holds ``train_config.json`` (the resolved settings), ``policy_config.json``,
-``losses.csv`` / ``losses.png``, ``checkpoint/`` (the latest policy, loadable by the runner),
-``best_checkpoint/`` (the epoch of lowest validation loss, when there is a validation split) and
-``train_state/`` (optimizer, LR schedule, EMA, RNG, epoch) for ``--resume``.
+``summary.json`` and what each epoch's save writes into a new ``epochs/epoch-NNNN/``:
+``checkpoint/`` (the latest policy, loadable by the runner), ``best_checkpoint/`` (the epoch of
+lowest validation loss, when there is a validation split), ``train_state/`` (optimizer, LR schedule,
+EMA, RNG, epoch) for ``--resume``, and ``losses.csv`` / ``losses.png``. The save is committed by
+one rename, of the link ``current`` to that directory; the run's ``checkpoint``, ``best_checkpoint``,
+``train_state`` and ``losses.*`` are links through ``current``. So a kill at any moment leaves the
+last committed epoch whole, and a resume goes on from it exactly.
 """
 
 from __future__ import annotations
@@ -13,23 +17,36 @@ import csv
 import dataclasses
 import json
 import os
+import pickle
 import shutil
 import time
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
 import torch.distributed as dist
-from safetensors.torch import load_file, save_file
+from safetensors.torch import save_file
 
-from cdp_data.dataset import WindowDataset
-from cdp_data.shards import PLUG_IN_HAND, TACTILE, WRIST, load_manifest
-from cdp_train.checkpoint import load_backbone_weights, load_policy, read_checkpoint_config, save_checkpoint
+from cdp_data.dataset import WindowDataset, manifest_digest, read_manifest
+from cdp_data.shards import PLUG_IN_HAND, TACTILE, WRIST
+from cdp_train.checkpoint import (
+    load_backbone_weights,
+    load_policy,
+    load_weights,
+    read_checkpoint_config,
+    read_tensors,
+    save_checkpoint,
+)
 from cdp_train.configuration import PolicyConfig
 from cdp_train.modeling import DiffusionPolicy, make_ema, make_lr_schedule, make_optimizer
 
 BEST_CHECKPOINT = "best_checkpoint"  # the epoch with the lowest validation loss (EMA weights), beside the last
+TRAIN_CONFIG = "train_config.json"
+EPOCHS = "epochs"  # epochs/epoch-NNNN: all that one epoch's save writes
+CURRENT = "current"  # the link to the committed epoch directory
+COMMITTED = ("checkpoint", BEST_CHECKPOINT, "train_state", "losses.csv", "losses.png")  # links through `current`
 
 
 class TrainingError(ValueError):
@@ -129,31 +146,111 @@ class _Distributed:
         return bool(lo == hi)
 
 
-def _save_train_state(path: Path, epoch: int, step: int, optimizer, schedule, ema, history: list[dict]) -> None:
-    path.mkdir(parents=True, exist_ok=True)
-    tmp = path / "state.pt.tmp"
+def run_exists(out: Path | str) -> bool:
+    """Whether `out` holds a training run (started, if not necessarily past its first epoch)."""
+    return (Path(out) / TRAIN_CONFIG).is_file()
+
+
+def _one_line(err: BaseException) -> str:
+    return " ".join(str(err).split()) or type(err).__name__
+
+
+def _read_json(path: Path) -> dict:
+    try:
+        data = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise TrainingError(f"{path}: missing") from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
+        raise TrainingError(f"{path}: not readable JSON ({_one_line(err)})") from None
+    if not isinstance(data, dict):
+        raise TrainingError(f"{path}: expected a JSON object")
+    return data
+
+
+def _write_atomically(path: Path, text: str) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+def _save_train_state(path: Path, optimizer, schedule, ema, history: list[dict], dataset: str) -> None:
+    path.mkdir(parents=True)
     torch.save({"optimizer": optimizer.state_dict(), "schedule": schedule.state_dict(),
-                "ema_step": ema.optimization_step}, tmp)
-    os.replace(tmp, path / "state.pt")
+                "ema_step": ema.optimization_step}, path / "state.pt")
     save_file({f"ema.{i}": p.detach().contiguous() for i, p in enumerate(ema.shadow_params)}
               | {"torch_rng": torch.get_rng_state()}, str(path / "ema_rng.safetensors"))
-    (path / "progress.json").write_text(json.dumps({"epoch": epoch, "step": step, "history": history}))
+    progress = {"epoch": history[-1]["epoch"], "step": history[-1]["step"], "history": history, "dataset": dataset}
+    (path / "progress.json").write_text(json.dumps(progress))
 
 
-def _load_train_state(path: Path, optimizer, schedule, ema) -> tuple[int, int, list[dict]]:
+def _load_train_state(path: Path, optimizer, schedule, ema) -> dict:
+    """Restore the optimizer, schedule, EMA and RNG saved in `path`; its progress.json, checked."""
+    progress = _read_json(path / "progress.json")
+    if not (isinstance(progress.get("epoch"), int) and isinstance(progress.get("step"), int)
+            and isinstance(progress.get("history"), list) and len(progress["history"]) == progress["epoch"]):
+        raise TrainingError(f"{path / 'progress.json'}: expected epoch, step and the history of every epoch")
+    state_file = path / "state.pt"
+    if not state_file.is_file():
+        raise TrainingError(f"{state_file}: missing")
     try:
-        state = torch.load(path / "state.pt", weights_only=True)  # tensors and plain containers only
-        tensors = load_file(str(path / "ema_rng.safetensors"))
-        progress = json.loads((path / "progress.json").read_text())
-    except (OSError, RuntimeError, json.JSONDecodeError) as err:
-        raise TrainingError(f"{path}: cannot resume ({err})") from None
-    optimizer.load_state_dict(state["optimizer"])
-    schedule.load_state_dict(state["schedule"])
-    ema.optimization_step = int(state["ema_step"])
-    for i, p in enumerate(ema.shadow_params):
-        p.data.copy_(tensors[f"ema.{i}"])
-    torch.set_rng_state(tensors["torch_rng"])
+        with warnings.catch_warnings():  # about the pickle protocol of a foreign file: the error says enough
+            warnings.simplefilter("ignore")
+            state = torch.load(state_file, weights_only=True)  # tensors and plain containers only
+    except Exception as err:  # torch raises UnpicklingError, RuntimeError, EOFError... for a damaged file
+        reason = ("it holds more than tensors and plain containers, so it was not unpickled"
+                  if isinstance(err, pickle.UnpicklingError) else _one_line(err).split(". ")[0])
+        raise TrainingError(f"{state_file}: not a weights-only torch file ({reason})") from None
+    tensors = read_tensors(path / "ema_rng.safetensors")
+    try:
+        optimizer.load_state_dict(state["optimizer"])
+        schedule.load_state_dict(state["schedule"])
+        ema.optimization_step = int(state["ema_step"])
+        for group in optimizer.param_groups:
+            for p in group["params"]:
+                for value in optimizer.state.get(p, {}).values():
+                    if isinstance(value, torch.Tensor) and value.dim() and value.shape != p.shape:
+                        raise ValueError(f"optimizer state of shape {tuple(value.shape)} for a parameter of "
+                                         f"shape {tuple(p.shape)}")
+    except (KeyError, TypeError, ValueError, RuntimeError) as err:
+        raise TrainingError(f"{state_file}: does not fit this run ({_one_line(err)})") from None
+    try:
+        for i, p in enumerate(ema.shadow_params):
+            p.data.copy_(tensors[f"ema.{i}"])
+        torch.set_rng_state(tensors["torch_rng"])
+    except (KeyError, TypeError, RuntimeError) as err:
+        raise TrainingError(f"{path / 'ema_rng.safetensors'}: does not fit this run ({_one_line(err)})") from None
+    return progress
+
+
+def _resume(out: Path, cfg: TrainConfig, dataset: str, model, optimizer, schedule, ema) -> tuple[int, int, list]:
+    """The committed epoch's state restored into the model, optimizer, schedule and EMA: (epoch, step, history)."""
+    # Through the run's links (or, in a run of an older cdp-train, its directories) unless the save that
+    # turned those directories into links was cut short.
+    linked = all((out / name).is_symlink() for name in ("checkpoint", "train_state"))
+    committed = out / CURRENT if (out / CURRENT).exists() and not linked else out
+    checkpoint_config = committed / "checkpoint" / "config.json"
+    try:
+        saved_epoch = json.loads(checkpoint_config.read_text())["extra"]["epoch"]
+    except (OSError, ValueError, KeyError, TypeError) as err:
+        raise TrainingError(f"{checkpoint_config}: no epoch to resume from ({_one_line(err)})") from None
+    progress = _load_train_state(committed / "train_state", optimizer, schedule, ema)
+    if progress["epoch"] != saved_epoch:  # only in a run of an older cdp-train, whose save was not one unit
+        raise TrainingError(f"{out}: its checkpoint is of epoch {saved_epoch} but its training state of epoch "
+                            f"{progress['epoch']} (a save was cut short); it cannot be resumed exactly: train again "
+                            f"into another --out")
+    if progress.get("dataset", dataset) != dataset:
+        raise TrainingError(f"{cfg.dataset}: changed since {out} trained on it (its manifest.json differs); a "
+                            f"resume needs the same dataset: train into another --out")
+    load_weights(committed / "checkpoint", model)
     return progress["epoch"], progress["step"], progress["history"]
+
+
+def _write_losses(history: list[dict], directory: Path) -> None:
+    with (directory / "losses.csv").open("w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(history[0]))
+        writer.writeheader()
+        writer.writerows(history)
+    _plot_losses(history, directory / "losses.png")
 
 
 def _plot_losses(history: list[dict], path: Path) -> None:
@@ -212,9 +309,14 @@ def train(cfg: TrainConfig, progress=None) -> dict:
     """Train (or resume) a run; returns its summary. ``progress(done, total, message)`` reports batches."""
     ddp = _Distributed()
     out = Path(cfg.out)
-    manifest = load_manifest(Path(cfg.dataset))
-    if manifest is None:
-        raise TrainingError(f"{cfg.dataset}: no manifest.json (make the dataset with cdp-segment)")
+    if run_exists(out):
+        if _read_json(out / TRAIN_CONFIG) != _jsonable(cfg):
+            raise TrainingError(f"{out / TRAIN_CONFIG}: the run was started with other settings; "
+                                f"use another --out or the same options")
+    elif out.is_dir() and any(not p.name.startswith(f".{TRAIN_CONFIG}") for p in out.iterdir()):
+        raise TrainingError(f"{out}: not empty and holds no training run; choose a new or empty --out")
+    manifest = read_manifest(cfg.dataset)
+    dataset_digest = manifest_digest(manifest)
     train_eps, val_eps = split_episodes(manifest, cfg.val_fraction, cfg.seed, cfg.train_on_failures)
     if cfg.init:
         policy_config = read_checkpoint_config(cfg.init)
@@ -258,18 +360,15 @@ def train(cfg: TrainConfig, progress=None) -> dict:
         loss_of = torch.nn.parallel.DistributedDataParallel(loss_of)
 
     start_epoch, step, history = 0, 0, []
-    state_dir = out / "train_state"
-    if (state_dir / "progress.json").is_file():
-        saved = json.loads((out / "train_config.json").read_text())
-        if saved != _jsonable(cfg):
-            raise TrainingError(f"{out / 'train_config.json'}: the run was started with other settings; "
-                                f"use another --out or the same options")
-        model.load_state_dict(load_file(str(out / "checkpoint" / "model.safetensors")))
-        start_epoch, step, history = _load_train_state(state_dir, optimizer, schedule, ema)
+    if (out / CURRENT).exists() or (out / "train_state").exists():
+        start_epoch, step, history = _resume(out, cfg, dataset_digest, model, optimizer, schedule, ema)
+        if ddp.main and (out / CURRENT).exists():  # what a kill after the last commit may have left undone
+            _link_committed(out)
+            _remove_uncommitted(out)
     elif ddp.main:
         out.mkdir(parents=True, exist_ok=True)
-        (out / "train_config.json").write_text(json.dumps(_jsonable(cfg), indent=2))
-        (out / "policy_config.json").write_text(policy_config.to_json())
+        _write_atomically(out / TRAIN_CONFIG, json.dumps(_jsonable(cfg), indent=2))
+        _write_atomically(out / "policy_config.json", policy_config.to_json())
 
     eval_model = DiffusionPolicy(model.config, model.stats) if val_set is not None else None
     val_loader = torch.utils.data.DataLoader(val_set, batch_size=cfg.batch_size, num_workers=cfg.num_workers) \
@@ -309,14 +408,14 @@ def train(cfg: TrainConfig, progress=None) -> dict:
                         "val_loss": val_loss, "lr": schedule.get_last_lr()[0],
                         "wall_s": round(time.perf_counter() - started, 2)})
         if ddp.main:
-            _write_epoch(out, model, ema, epoch + 1, step, optimizer, schedule, history)
+            _commit_epoch(out, model, ema, optimizer, schedule, history, dataset_digest)
     summary = {"epochs": cfg.epochs, "steps": step, "train_episodes": len(train_eps), "val_episodes": len(val_eps),
                "windows": len(train_set), "final_train_loss": history[-1]["train_loss"] if history else None,
                "final_val_loss": history[-1]["val_loss"] if history else None, "ranks": ddp.world,
                "ranks_in_sync": in_sync, "policy_config_hash": policy_config.config_hash(),
                "modalities": policy_config.modality_label}
     if ddp.main:
-        (out / "summary.json").write_text(json.dumps(summary, indent=2))
+        _write_atomically(out / "summary.json", json.dumps(summary, indent=2))
     if ddp.world > 1:
         dist.barrier()
     return summary
@@ -333,29 +432,66 @@ class _LossModule(torch.nn.Module):
         return self.policy.compute_loss(batch)
 
 
-def _replace_checkpoint(checkpoint: Path, model, ema, extra: dict) -> None:
-    """Write a checkpoint directory beside the old one, then swap: a crash leaves one of them whole."""
-    tmp, old = checkpoint.with_name(f".{checkpoint.name}.tmp"), checkpoint.with_name(f".{checkpoint.name}.old")
-    save_checkpoint(tmp, model, ema, extra=extra)
-    if checkpoint.exists():
-        os.replace(checkpoint, old)
-    os.replace(tmp, checkpoint)
-    if old.exists():
-        shutil.rmtree(old)
+def _link_files(source: Path, target: Path) -> None:
+    """`target` as a directory of hard links to `source`'s files (saved files are never changed in place)."""
+    target.mkdir()
+    for path in source.iterdir():
+        try:
+            os.link(path, target / path.name)
+        except OSError:  # a file system without hard links
+            shutil.copy2(path, target / path.name)
 
 
-def _write_epoch(out: Path, model, ema, epoch: int, step: int, optimizer, schedule, history: list[dict]) -> None:
-    extra = {"epoch": epoch, "step": step, "val_loss": history[-1]["val_loss"]}
-    _replace_checkpoint(out / "checkpoint", model, ema, extra)
+def _replace_with_link(path: Path, target: Path) -> None:
+    """Make `path` a symbolic link to `target`, by a rename."""
+    tmp = path.with_name(f".{path.name}.link")
+    tmp.unlink(missing_ok=True)
+    tmp.symlink_to(target)
+    os.replace(tmp, path)
+
+
+def _commit_epoch(out: Path, model, ema, optimizer, schedule, history: list[dict], dataset: str) -> None:
+    """Write everything of the epoch just trained into a new directory, then commit it by pointing
+    ``current`` at it; the previous epoch's directory goes after the commit."""
+    epoch, step, val_loss = history[-1]["epoch"], history[-1]["step"], history[-1]["val_loss"]
+    new = out / EPOCHS / f"epoch-{epoch:04d}"
+    if new.exists():
+        shutil.rmtree(new)  # a save cut short before its commit
+    new.mkdir(parents=True)
+    save_checkpoint(new / "checkpoint", model, ema, extra={"epoch": epoch, "step": step, "val_loss": val_loss})
     val_losses = [h["val_loss"] for h in history if h["val_loss"] is not None]
-    if val_losses and history[-1]["val_loss"] == min(val_losses):
-        _replace_checkpoint(out / BEST_CHECKPOINT, model, ema, extra)
-    _save_train_state(out / "train_state", epoch, step, optimizer, schedule, ema, history)
-    with (out / "losses.csv").open("w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=list(history[0]))
-        writer.writeheader()
-        writer.writerows(history)
-    _plot_losses(history, out / "losses.png")
+    if val_losses and val_loss == min(val_losses):
+        _link_files(new / "checkpoint", new / BEST_CHECKPOINT)
+    elif (out / BEST_CHECKPOINT).is_dir():
+        _link_files(out / BEST_CHECKPOINT, new / BEST_CHECKPOINT)
+    _save_train_state(new / "train_state", optimizer, schedule, ema, history, dataset)
+    _write_losses(history, new)
+    _replace_with_link(out / CURRENT, new.relative_to(out))
+    _link_committed(out)
+    _remove_uncommitted(out)
+
+
+def _link_committed(out: Path) -> None:
+    """The run's checkpoint, best_checkpoint, train_state and losses as links through ``current``. In a run
+    of an older cdp-train they are directories and files: a directory is moved aside, then removed."""
+    for name in COMMITTED:
+        path, aside = out / name, out / f".{name}.replaced"
+        if (out / CURRENT / name).exists() and not path.is_symlink():
+            if path.is_dir():
+                if aside.exists():
+                    shutil.rmtree(aside)
+                os.replace(path, aside)
+            _replace_with_link(path, Path(CURRENT) / name)
+        if aside.exists():
+            shutil.rmtree(aside)
+
+
+def _remove_uncommitted(out: Path) -> None:
+    """The epoch directories other than the committed one: the last epoch's, or a save cut short."""
+    committed = (out / CURRENT).resolve()
+    for stale in (out / EPOCHS).glob("epoch-*"):
+        if stale.resolve() != committed:
+            shutil.rmtree(stale)
 
 
 def _jsonable(cfg: TrainConfig) -> dict:
