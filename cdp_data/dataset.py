@@ -30,6 +30,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import torch
 
+from cdp_data.errors import DatasetError
 from cdp_data.shards import (
     IMAGE_SOURCES,
     MANIFEST,
@@ -46,17 +47,6 @@ STAT_FIELDS = ("count", "min", "max", "mean", "std", "sum", "sum_sq")
 PNG_SIGNATURE, PNG_END = b"\x89PNG\r\n\x1a\n", b"\x00\x00\x00\x00IEND\xaeB`\x82"
 JPEG_START, JPEG_END = b"\xff\xd8", b"\xff\xd9"
 JPEG_FRAME_MARKERS = frozenset(range(0xC0, 0xD0)) - {0xC4, 0xC8, 0xCC}  # SOFn; C4/C8/CC are other segments
-
-
-class DatasetError(ValueError):
-    """A shard dataset cannot be used as it is; ``str`` names the file (and row) and the problem."""
-
-    def __init__(self, path: str | Path, problem: str | None = None) -> None:
-        if problem is None:  # rebuilt by a DataLoader from a worker's traceback text, whose last line is the error
-            path, _, problem = str(path).strip().splitlines()[-1].partition("DatasetError: ")[2].partition(": ")
-        super().__init__(f"{path}: {problem}")
-        self.path = str(path)
-        self.problem = problem
 
 
 def read_manifest(root: str | Path) -> dict:

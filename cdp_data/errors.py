@@ -24,7 +24,12 @@ class TopicMapError(FileProblem):
 
 
 class DatasetError(FileProblem):
-    """A dataset directory cannot be read or written as asked."""
+    """A dataset directory cannot be read or written as asked (``str`` names the file, and row where it applies)."""
+
+    def __init__(self, path: str | Path, problem: str | None = None):
+        if problem is None:  # rebuilt by a DataLoader from a worker's traceback text, whose last line is the error
+            path, _, problem = str(path).strip().splitlines()[-1].partition("DatasetError: ")[2].partition(": ")
+        super().__init__(path, problem)
 
 
 class IncompatibleEpisode(ValueError):

@@ -297,13 +297,14 @@ class ShardWriter:
         (self.root / "labels").mkdir(parents=True, exist_ok=True)
 
         def write_shard(tmp: Path) -> None:
-            with pq.ParquetWriter(tmp, self.schema, compression="zstd") as writer:
+            with pq.ParquetWriter(tmp, self.schema, compression="zstd", write_page_checksum=True) as writer:
                 for table in self._tables:  # a row group per episode (split when long)
                     writer.write_table(table, row_group_size=ROW_GROUP_ROWS)
 
         _atomic_write(self.root / self.shard_name, write_shard)
         for name, table in self._labels.items():
-            _atomic_write(self.root / name, lambda tmp, t=table: pq.write_table(t, tmp, compression="zstd"))
+            _atomic_write(self.root / name, lambda tmp, t=table: pq.write_table(t, tmp, compression="zstd",
+                                                                             write_page_checksum=True))
         manifest = dict(self.manifest)
         manifest["features"] = {
             **{name: {"dtype": "image", "encoding": IMAGE_SOURCES[name][1], "shape": self.image_shapes[name]}

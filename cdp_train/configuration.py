@@ -337,8 +337,3 @@ _PRESETS: dict[str, PolicyConfig] = {
         diffusion_step_embed_dim=128,
     ),
 }
-
-
-def preset(name: str, **overrides: Any) -> PolicyConfig:
-    return PolicyConfig.preset(name, **overrides)
-

@@ -3,7 +3,6 @@ truncations and bit flips of its manifest.json. Each damaged dataset must either
 naming a file of the dataset, or give exactly the data of the undamaged one; never a traceback, never a
 wrong value accepted."""
 
-import functools
 import shutil
 from pathlib import Path
 
@@ -24,15 +23,13 @@ IMAGES = [WRIST, *TACTILE]
 
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory) -> Path:
-    """Four episodes segmented into one shard, its pages under CRC-32 checksums: without them a flipped bit in
-    an image's bytes can still decode, to another image, which no reader could tell."""
+    """Four episodes segmented into one shard; cdp-segment writes its pages under CRC-32 checksums: without them
+    a flipped bit in an image's bytes can still decode, to another image, which no reader could tell."""
     root = tmp_path_factory.mktemp("fuzz")
     recorded = CliRunner().invoke(collect_main, ["--connector", "te_mini_umnl_6,usb_a", "--episodes", "2",
                                                  "--out", str(root / "demos")])
     assert recorded.exit_code == 0, recorded.output
-    with pytest.MonkeyPatch.context() as patch:
-        patch.setattr(pq, "ParquetWriter", functools.partial(pq.ParquetWriter, write_page_checksum=True))
-        segmented = CliRunner().invoke(segment_main, [str(root / "demos"), "--out", str(root / "ds")])
+    segmented = CliRunner().invoke(segment_main, [str(root / "demos"), "--out", str(root / "ds")])
     assert segmented.exit_code == 0, segmented.output
     return root / "ds"
 
