@@ -1,7 +1,9 @@
 """Reading an episode — a sim log or a real ROS 2 bag — into time-stamped streams of the topic contract.
 
-Streams are aligned on ``header.stamp`` (the sensor time), not on log time; headerless messages
-(the demonstrator's phase) use log time. Each contract stream comes from exactly one channel.
+An episode is a ``.mcap`` file or a rosbag2 bag folder (``cdp_data.bags``). Streams are aligned on
+``header.stamp`` (the sensor time), not on log time; headerless messages (the demonstrator's phase,
+a robot's outcome) use log time. Each contract stream comes from exactly one channel, and its values
+are turned into the contract's axes and units by the topic map.
 
 The file is read record by record, each bounded by its own length and checked (chunk CRCs, the
 data-section CRC when written, the summary's CRC, statistics and chunk index against the data).
@@ -31,9 +33,10 @@ from mcap.records import Channel, Chunk, ChunkIndex, DataEnd, Footer, Header, Me
 from mcap_ros2.decoder import DecoderFactory
 from PIL import Image
 
+from cdp_data.bags import bag_part_problem, is_bag, read_bag
 from cdp_data.errors import EpisodeFileError
 from cdp_data.mcap_writer import EPISODE_METADATA
-from cdp_data.topics import CONTRACT, DEFAULT_TOPIC_MAP, TopicMap
+from cdp_data.topics import CONTRACT, DEFAULT_TOPIC_MAP, STREAMS, TopicMap
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 RAW_ENCODINGS = {"rgb8": 3, "bgr8": 3, "mono8": 1, "32FC1": 1}
@@ -147,10 +150,11 @@ class SynchronizedSteps:
 
 def read_episode(path: str | Path, topic_map: TopicMap = DEFAULT_TOPIC_MAP,
                  required: tuple[str, ...] | None = None) -> Episode:
-    """Read and check one episode file. ``required`` defaults to the contract's required streams."""
+    """Read and check one episode (a ``.mcap`` file or a bag folder). ``required`` defaults to the contract's
+    required streams."""
     path = Path(path)
     required = tuple(k for k, s in CONTRACT.items() if s.required) if required is None else required
-    raw = _read_records(path)
+    raw = _read_bag(path) if is_bag(path) else _read_records(path)
     episode = Episode(path=path, metadata=raw.metadata, recovery=raw.recovery, cut_short=raw.cut_short)
     streams = _stream_channels(path, raw, topic_map)
     for key in required:
@@ -173,9 +177,9 @@ def read_episode(path: str | Path, topic_map: TopicMap = DEFAULT_TOPIC_MAP,
     for key, items in collected.items():
         topic = topic_map.topic(key)
         try:
-            _add_stream(episode, key, items, topic)
+            _add_stream(episode, key, items, topic, topic_map)
         except AttributeError as err:  # a schema named like a contract type but defining other fields
-            raise EpisodeFileError(path, f"messages on {topic} lack the fields of {CONTRACT[key].types[0]} "
+            raise EpisodeFileError(path, f"messages on {topic} lack the fields of {STREAMS[key].types[0]} "
                                          f"({err})") from None
     return episode
 
@@ -196,7 +200,7 @@ def _stream_channels(path: Path, raw: _RawEpisode, topic_map: TopicMap) -> dict[
                                   for c in channels)
             raise EpisodeFileError(path, f"{len(channels)} channels on {channels[0].topic} (stream '{key}'): "
                                          f"{listed}; a stream is read from one channel, never merged")
-        channel, spec = channels[0], CONTRACT[key]
+        channel, spec = channels[0], STREAMS[key]
         schema = raw.schemas.get(channel.schema_id)
         if schema is None or schema.name not in spec.types or schema.encoding != "ros2msg":
             mapped = f"; {topic_map.source} maps this topic to '{key}'" if topic_map.source != "default" else ""
@@ -218,7 +222,7 @@ def _what_the_file_has(raw: _RawEpisode, topic_map: TopicMap, key: str) -> str:
     carrying = {m.channel_id for m in raw.messages}
     mapped = set(topic_map.topics.values())
     offers = sorted({f"{_schema_name(raw, c)} on {c.topic}" for c in raw.channels.values()
-                     if c.id in carrying and c.topic not in mapped and _schema_name(raw, c) in CONTRACT[key].types})
+                     if c.id in carrying and c.topic not in mapped and _schema_name(raw, c) in STREAMS[key].types})
     return f"; the file has {', '.join(offers)}" if offers else ""
 
 
@@ -325,9 +329,19 @@ class _RawEpisode:
     cut_short: bool
 
 
+def _read_bag(path: Path) -> _RawEpisode:
+    bag = read_bag(path)
+    return _RawEpisode(bag.schemas, bag.channels, bag.messages, bag.metadata, recovery=None, cut_short=False)
+
+
 def _read_records(path: Path) -> _RawEpisode:
+    if path.is_dir():
+        raise EpisodeFileError(path, "a directory that is not a rosbag2 bag (no metadata.yaml): an episode is a "
+                                     ".mcap file or a bag folder")
     if not path.is_file():
-        raise EpisodeFileError(path, "no such file")
+        raise EpisodeFileError(path, "no such file or bag folder")
+    if problem := bag_part_problem(path):
+        raise EpisodeFileError(path, problem)
     data = memoryview(path.read_bytes())
     if not data:
         raise EpisodeFileError(path, "empty file (0 bytes)")
@@ -563,12 +577,12 @@ def _stamp(msg) -> int:
     return int(msg.header.stamp.sec) * 10**9 + int(msg.header.stamp.nanosec)
 
 
-def _add_stream(episode: Episode, key: str, items: list, topic: str) -> None:
+def _add_stream(episode: Episode, key: str, items: list, topic: str, topic_map: TopicMap) -> None:
     path = episode.path
-    if key == "phase":
+    if key in ("phase", "outcome"):
         stamps = np.array([m.log_time for m, _ in items], dtype=np.int64)
         _check_stamps(path, topic, stamps)
-        episode.labels[key] = Labels(stamps, [str(d.data) for _, d in items])
+        episode.labels[key] = Labels(stamps, [_label(key, d.data) for _, d in items])
         return
     nanosec = np.array([int(d.header.stamp.nanosec) for _, d in items])
     if (nanosec >= 10**9).any():
@@ -592,7 +606,14 @@ def _add_stream(episode: Episode, key: str, items: list, topic: str) -> None:
         i = int(np.flatnonzero(bad)[0])
         raise EpisodeFileError(path, f"non-finite reading (NaN/inf) on {topic} at message {i} "
                                      f"(stamp {stamps[i] / 1e9:.6f} s)")
-    episode.series[key] = Series(stamps, array)
+    episode.series[key] = Series(stamps, topic_map.to_contract(key, array))
+
+
+def _label(key: str, data) -> str:
+    """A label as the project spells it: a Bool outcome is ``success`` or ``failure``."""
+    if key == "outcome" and isinstance(data, bool):
+        return "success" if data else "failure"
+    return str(data)
 
 
 def _check_stamps(path: Path, topic: str, stamps: np.ndarray) -> None:

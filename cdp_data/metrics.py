@@ -18,16 +18,21 @@ gives the same numbers as a sim log:
   largest ``|Fz|``; the two differ only when the largest excursion is a pull.
 - **Completion time T**: from the first wrench stamp to the moment of success. A recorded episode
   stops when it succeeds, so for an outcome read from the file's metadata this is the window's
-  duration; for success judged from a mated height (below) it is the first TCP stamp at or below it.
+  duration; for success judged from a mated height (below) it is the first TCP stamp that is mated.
 
-Outcome: success or failure is a fact about the task (is the plug mated?) that force and pose alone
-cannot establish reliably — the simulator decides it from the plug tip's true position in the socket,
-which no sensor stream carries. So it is read from the episode's metadata (``outcome``,
-``termination_reason``), which the recorder writes and which a real robot's operator can supply. A
-bag without that metadata takes it from the run's sidecar ``episodes.toml`` (see ``Sidecar``): an
-explicit outcome, or a mated height (``mated_tcp_z_m``, the episode's own metadata first) — success
-when the measured TCP z reaches it. With neither, the outcome is ``unknown``: the episode counts in
-the force statistics over all episodes but not in the success rate or the success-only columns.
+Outcome (``episode_facts``, ``judge_outcome``; ``cdp-segment`` labels the terminal step with the same):
+success or failure is a fact about the task (is the plug mated?) that force and pose alone cannot
+establish reliably — the simulator decides it from the plug tip's true position in the socket, which
+no sensor stream carries. So it is read, first that gives one, from
+1. the episode's metadata (``outcome``, ``termination_reason``): what the recorder writes, and a bag
+   folder's ``custom_data`` in its ``metadata.yaml``;
+2. the sidecar ``episodes.toml`` beside the episode (see ``Sidecar``), an explicit outcome;
+3. the episode's ``outcome`` topic (``cdp_data.topics.ROBOT_STREAMS``), its last message;
+4. a mated height (``mated_tcp_z_m``: the episode's own metadata, else the sidecar's, else the robot
+   settings' ``[outcome]``): success when the measured TCP gets mated (``cdp_data.segment.is_mated``,
+   the same test that ends the insertion phase).
+With none, the outcome is ``unknown``: the episode counts in the force statistics over all episodes
+but not in the success rate or the success-only columns.
 
 Per group (``group_metrics``), as in the paper's Tables I/II: S = N_succ / N_eps (episodes of known
 outcome), T̄s over successful episodes, F̄z and Fz^max over all and over successful episodes, each as
@@ -47,6 +52,7 @@ import numpy as np
 
 from cdp_data.errors import EpisodeFileError
 from cdp_data.mcap_reader import Episode
+from cdp_data.segment import MATED_MARGIN_M, is_mated
 from cdp_sim.errors import ConfigError
 from cdp_sim.tomlconfig import read_toml
 
@@ -67,14 +73,28 @@ class EpisodeFacts:
     seed: int | None = None
     outcome: str = "unknown"
     termination_reason: str = "unknown"
-    mated_tcp_z_m: float | None = None  # success when the measured TCP z is at or below this
-    source: str = "none"  # where the outcome came from: "metadata", "sidecar", "mated height", "none"
+    mated_tcp_z_m: float | None = None  # success when the measured TCP gets mated at this height
+    source: str = "none"  # where the outcome came from: "metadata", "sidecar", "topic", "mated height", "none"
+
+
+@dataclass(frozen=True)
+class OutcomeRule:
+    """A robot's rule for episodes whose outcome nobody recorded (the ``[outcome]`` table of its settings):
+    success when the TCP gets mated at ``mated_tcp_z_m`` (world frame, m; ``is_mated`` with this margin)."""
+
+    mated_tcp_z_m: float | None = None
+    mated_margin_m: float = MATED_MARGIN_M
+
+    def __post_init__(self) -> None:
+        if self.mated_margin_m < 0:
+            raise ValueError("outcome: mated_margin_m must be >= 0")
 
 
 @dataclass(frozen=True)
 class Sidecar:
-    """A run's ``episodes.toml``: facts for bags without episode metadata. Top-level keys apply to
-    every episode of the run; an ``[episodes."FILE.mcap"]`` table overrides them for one file::
+    """The ``episodes.toml`` of a directory of episodes: facts for bags without episode metadata. Top-level
+    keys apply to every episode in the directory; an ``[episodes."NAME"]`` table (a file name, or a bag
+    folder's name) overrides them for one episode::
 
         connector = "te_mini_umnl_6"
         controller = "policy:vft"
@@ -119,24 +139,57 @@ def _check_sidecar_table(path: Path, prefix: str, table: dict) -> None:
             raise ConfigError(str(path), f"'{prefix}outcome' must be one of {', '.join(OUTCOMES)}")
 
 
-def episode_facts(metadata: dict, sidecar: dict | None = None) -> EpisodeFacts:
-    """The episode's facts: its metadata first, the sidecar for whatever the metadata lacks."""
-    side = sidecar or {}
+class Sidecars:
+    """The sidecar facts of episodes (files or bag folders), each from the ``episodes.toml`` in its directory,
+    read once per directory; a malformed one raises ``ConfigError``."""
+
+    def __init__(self) -> None:
+        self._read: dict[Path, Sidecar] = {}
+
+    def of(self, path: Path) -> Sidecar:
+        """The sidecar of the directory holding episode ``path``."""
+        folder = path.parent
+        if folder not in self._read:
+            self._read[folder] = read_sidecar(folder)
+        return self._read[folder]
+
+
+def episode_facts(episode: Episode, sidecar: dict | None = None, rule: OutcomeRule = OutcomeRule()) -> EpisodeFacts:
+    """The episode's facts, each from the first source that has it (see the module's docstring)."""
+    metadata, side = episode.metadata, sidecar or {}
     seed = metadata.get("seed")
     labels = {k: str(metadata.get(k) or side.get(k) or "unknown") for k in ("connector", "controller")}
-    mated = metadata.get("mated_tcp_z_m")  # sim logs record it; a real bag's comes from the sidecar
-    mated = side.get("mated_tcp_z_m") if mated is None else mated
-    mated = None if mated is None else float(mated)
+    mated = next((float(m) for m in (metadata.get("mated_tcp_z_m"), side.get("mated_tcp_z_m"), rule.mated_tcp_z_m)
+                  if m is not None), None)
+    known = {"seed": _int_or_none(seed), "mated_tcp_z_m": mated, **labels}
     if metadata.get("outcome") in ("success", "failure"):
-        return EpisodeFacts(**labels, seed=_int_or_none(seed), outcome=metadata["outcome"],
+        return EpisodeFacts(**known, outcome=metadata["outcome"],
                             termination_reason=str(metadata.get("termination_reason") or metadata["outcome"]),
-                            mated_tcp_z_m=mated, source="metadata")
+                            source="metadata")
     if side.get("outcome") in ("success", "failure"):
-        return EpisodeFacts(**labels, seed=_int_or_none(seed), outcome=side["outcome"],
-                            termination_reason=side.get("termination_reason", side["outcome"]),
-                            mated_tcp_z_m=mated, source="sidecar")
-    return EpisodeFacts(**labels, seed=_int_or_none(seed), mated_tcp_z_m=mated,
-                        source="mated height" if mated is not None else "none")
+        return EpisodeFacts(**known, outcome=side["outcome"],
+                            termination_reason=side.get("termination_reason", side["outcome"]), source="sidecar")
+    said = episode.labels.get("outcome")
+    if said is not None and said.values:
+        if said.values[-1] not in ("success", "failure"):
+            raise EpisodeFileError(episode.path, f"the outcome topic's last message is '{said.values[-1]}' "
+                                                 "(expected 'success' or 'failure', or a Bool)")
+        return EpisodeFacts(**known, outcome=said.values[-1], termination_reason=said.values[-1], source="topic")
+    return EpisodeFacts(**known, source="mated height" if mated is not None else "none")
+
+
+def judge_outcome(episode: Episode, facts: EpisodeFacts,
+                  margin_m: float = MATED_MARGIN_M) -> tuple[str, str, int | None]:
+    """(outcome, termination reason, moment of success in ns or None) of an episode with these facts."""
+    if facts.source != "mated height":
+        return facts.outcome, facts.termination_reason, None
+    pose = episode.series.get("tcp_pose")
+    if pose is None:
+        raise EpisodeFileError(episode.path, "no tcp_pose stream: the mated height cannot be checked")
+    mated = np.flatnonzero(is_mated(pose.values[:, 2], facts.mated_tcp_z_m, margin_m))
+    if len(mated) == 0:
+        return "failure", "not_mated", None
+    return "success", "mated_height", int(pose.stamps_ns[mated[0]])
 
 
 def _int_or_none(value) -> int | None:
@@ -176,7 +229,8 @@ def time_average(stamps_ns: np.ndarray, values: np.ndarray) -> float:
     return float(np.sum((values[1:] + values[:-1]) * dt_s) / 2.0 / np.sum(dt_s))
 
 
-def episode_metrics(episode: Episode, run: str = "", sidecar: dict | None = None) -> EpisodeMetrics:
+def episode_metrics(episode: Episode, run: str = "", sidecar: dict | None = None,
+                    rule: OutcomeRule = OutcomeRule()) -> EpisodeMetrics:
     """The paper's per-episode metrics; raises ``EpisodeFileError`` when the wrench cannot give them."""
     wrench = episode.series.get("wrench")
     if wrench is None:
@@ -185,12 +239,11 @@ def episode_metrics(episode: Episode, run: str = "", sidecar: dict | None = None
         raise EpisodeFileError(episode.path, f"wrench has {len(wrench.stamps_ns)} sample(s): no time span "
                                              "to average the force over")
     _check_wrench_spans_episode(episode, wrench.stamps_ns)
-    facts = episode_facts(episode.metadata, sidecar)
+    facts = episode_facts(episode, sidecar, rule)
     stamps, fz = wrench.stamps_ns, wrench.values[:, 2]
     start, end = int(stamps[0]), int(stamps[-1])
-    outcome, reason, done = facts.outcome, facts.termination_reason, end
-    if facts.source == "mated height":
-        outcome, reason, done = _judge_by_height(episode, facts.mated_tcp_z_m, end)
+    outcome, reason, succeeded_ns = judge_outcome(episode, facts, rule.mated_margin_m)
+    done = end if succeeded_ns is None else succeeded_ns
     return EpisodeMetrics(
         file=str(episode.path), run=run, connector=facts.connector, controller=facts.controller, seed=facts.seed,
         outcome=outcome, termination_reason=reason, outcome_source=facts.source,
@@ -209,16 +262,6 @@ def _check_wrench_spans_episode(episode: Episode, stamps_ns: np.ndarray) -> None
         raise EpisodeFileError(episode.path, f"the wrench spans {covered_ns / 1e9:.2f} s ({first:.2f}–{last:.2f} s) of "
                                              f"the episode's {duration_ns / 1e9:.2f} s: the force metrics and the "
                                              "completion time need it throughout")
-
-
-def _judge_by_height(episode: Episode, mated_z_m: float, end_ns: int) -> tuple[str, str, int]:
-    pose = episode.series.get("tcp_pose")
-    if pose is None:
-        raise EpisodeFileError(episode.path, "no tcp_pose stream: the sidecar's mated height cannot be checked")
-    mated = np.flatnonzero(pose.values[:, 2] <= mated_z_m)
-    if len(mated) == 0:
-        return "failure", "not_mated", end_ns
-    return "success", "mated_height", int(pose.stamps_ns[mated[0]])
 
 
 @dataclass(frozen=True)

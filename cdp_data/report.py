@@ -1,9 +1,11 @@
 """The evaluation report: the paper's metric tables (Markdown, CSV, HTML), plots (PNG) and a terminal summary.
 
-Inputs are run directories of episode files (``cdp-collect`` runs, policy rollouts, real bags);
-every file that is not reported is listed with the reason (``LeftOut``), and every file used although
-it was not whole with the reader's note, in the report and in the terminal. Definitions of the
-metrics are in ``cdp_data.metrics``.
+Inputs are runs of episodes (``cdp-collect`` runs, policy rollouts, real bags): directories of
+``.mcap`` files and rosbag2 bag folders, or one episode. Every episode that is not reported is
+listed with the reason (``LeftOut``), and every file used although it was not whole with the
+reader's note, in the report and in the terminal. Definitions of the metrics are in
+``cdp_data.metrics``; outcomes and phases follow the robot's settings (``cdp_data.robot``), as
+``cdp-segment``'s labels do.
 """
 
 from __future__ import annotations
@@ -25,6 +27,7 @@ from matplotlib.lines import Line2D
 from matplotlib.patches import Patch
 
 from cdp_data import paper_reference
+from cdp_data.bags import episode_paths, is_bag
 from cdp_data.collect import INDEX_NAME
 from cdp_data.errors import EpisodeFileError
 from cdp_data.mcap_reader import Episode, read_episode
@@ -40,11 +43,11 @@ from cdp_data.metrics import (
     summarize,
 )
 from cdp_data.paper_reference import PaperRow
-from cdp_data.segment import UnsegmentableEpisode, segment_episode
-from cdp_data.topics import DEFAULT_TOPIC_MAP, TopicMap
+from cdp_data.robot import DEFAULT_SETTINGS, RobotSettings
+from cdp_data.segment import PhaseLabels, UnsegmentableEpisode
+from cdp_sim.config import POLICY_RATE_HZ
 
 REQUIRED_STREAMS = ("wrench", "tcp_pose")  # what the metrics read; a bag without a camera still reports
-PHASE_RATE_HZ = 10.0  # segmentation steps for colouring traces by phase
 PHASE_COLORS = {"approach": "#4c78a8", "alignment": "#f58518", "insertion": "#54a24b"}
 UNLABELLED = "unlabelled"
 _OTHER_COLORS = ("#b279a2", "#e45756", "#72b7b2", "#9d755d", "#eeca3b")
@@ -82,6 +85,7 @@ class EpisodeRecord:
     trace: FzTrace
     rrd: Path | None = None
     recovery: str | None = None  # the reader's note on a file that was not whole but lost no message
+    phases: PhaseLabels | None = None  # as cdp-segment labels them; None when the episode never touched the socket
 
     def note(self) -> str | None:
         return f"used {self.metrics.file}: {self.recovery}" if self.recovery else None
@@ -93,6 +97,7 @@ class ReportOptions:
     compare: bool = False
     paper_reference: bool = False
     seed: int = 0  # for the jitter of points in distribution plots, so a report is reproducible
+    robot: dict = field(default_factory=dict)  # the robot settings the outcomes and phases came from
 
 
 @dataclass
@@ -107,16 +112,20 @@ class ReportFiles:
 
 
 def find_episodes(run: RunInput) -> tuple[list[Path], list[LeftOut]]:
-    """The finished episode files of a run directory, and what in it cannot be reported."""
-    if not run.path.is_dir():
-        return [], [LeftOut(str(run.path), "not a directory")]
-    files = sorted(run.path.glob("*.mcap"))
+    """The finished episodes of a run (a directory of ``.mcap`` files and bag folders, or one episode), and
+    what in it cannot be reported."""
+    if not run.path.exists():
+        return [], [LeftOut(str(run.path), "no such file or directory")]
+    if not run.path.is_dir() or is_bag(run.path):
+        return [run.path], []
+    files = episode_paths(run.path)
     left = [LeftOut(str(p), "unfinished recording (.partial: the recorder was interrupted)")
             for p in sorted(run.path.glob(f"*.mcap{PARTIAL_SUFFIX}"))]
     left += [LeftOut(str(run.path / name), f"listed in {INDEX_NAME} but the file is missing")
              for name in _indexed_files(run.path) if not (run.path / name).exists()]
     if not files:
-        left.append(LeftOut(str(run.path), "no finished episode files (*.mcap) in the run directory"))
+        left.append(LeftOut(str(run.path), "no finished episode files (*.mcap) in the run directory, and no "
+                                           "rosbag2 bag folders"))
     return files, left
 
 
@@ -127,36 +136,48 @@ def _indexed_files(run_dir: Path) -> list[str]:
         return []
 
 
-def episode_phases(episode: Episode, times_ns: np.ndarray) -> list[str] | None:
-    """The phase in effect at each of ``times_ns``, segmented from the episode's force and position
-    streams (as ``cdp-segment`` does, so demos, rollouts and real bags are coloured alike); None when
-    the episode cannot be segmented (it never touched the socket)."""
+def phase_labels(episode: Episode, settings: RobotSettings = DEFAULT_SETTINGS,
+                 sidecar: dict | None = None) -> PhaseLabels | None:
+    """The episode's phases segmented from its force and position streams with the robot's settings, as
+    ``cdp-segment`` labels them (so demos, rollouts and real bags are coloured alike, and plots, ``.rrd``
+    files and datasets agree); None when the episode cannot be segmented (it never touched the socket)."""
     try:
-        seg = segment_episode(episode, PHASE_RATE_HZ)
+        return settings.segment(episode, POLICY_RATE_HZ, sidecar).labels
     except UnsegmentableEpisode:
         return None
-    index = np.clip(np.searchsorted(seg.times_ns, times_ns, side="right") - 1, 0, len(seg.phases) - 1)
-    return [seg.phases[i] for i in index]
 
 
-def fz_trace(episode: Episode) -> FzTrace:
+def episode_phases(episode: Episode, times_ns: np.ndarray, settings: RobotSettings = DEFAULT_SETTINGS,
+                   sidecar: dict | None = None) -> list[str] | None:
+    """The phase in effect at each of ``times_ns`` (``phase_labels``); None when the episode has none."""
+    labels = phase_labels(episode, settings, sidecar)
+    return None if labels is None else labels.at(times_ns)
+
+
+def fz_trace(episode: Episode, settings: RobotSettings = DEFAULT_SETTINGS, sidecar: dict | None = None) -> FzTrace:
+    return _trace(episode, phase_labels(episode, settings, sidecar))
+
+
+def _trace(episode: Episode, phases: PhaseLabels | None) -> FzTrace:
     wrench = episode.series["wrench"]
     stride = max(1, math.ceil(len(wrench.stamps_ns) / _PLOT_POINTS))
     stamps = wrench.stamps_ns[::stride]
     return FzTrace((stamps - wrench.stamps_ns[0]) / 1e9, wrench.values[::stride, 2].copy(),
-                   episode_phases(episode, stamps))
+                   None if phases is None else phases.at(stamps))
 
 
 def load_episode(path: Path, run: str, sidecar: Sidecar,
-                 topic_map: TopicMap = DEFAULT_TOPIC_MAP) -> tuple[Episode, EpisodeRecord]:
+                 settings: RobotSettings = DEFAULT_SETTINGS) -> tuple[Episode, EpisodeRecord]:
     """Read one episode and compute its metrics; ``EpisodeFileError`` says why it cannot be reported.
     A file that was not whole is used, with the reader's note, exactly when no recorded message is
     missing (as ``cdp-segment`` does)."""
-    episode = read_episode(path, topic_map, required=REQUIRED_STREAMS)
+    episode = read_episode(path, settings.topic_map, required=REQUIRED_STREAMS)
     if episode.cut_short:
         raise EpisodeFileError(path, f"{episode.recovery}; an episode cut short would bias the metrics")
-    metrics = episode_metrics(episode, run, sidecar.for_file(path.name))
-    return episode, EpisodeRecord(metrics, fz_trace(episode), recovery=episode.recovery)
+    facts = sidecar.for_file(path.name)
+    metrics = episode_metrics(episode, run, facts, settings.outcome)
+    phases = phase_labels(episode, settings, facts)
+    return episode, EpisodeRecord(metrics, _trace(episode, phases), recovery=episode.recovery, phases=phases)
 
 
 # ----------------------------------------------------------------------------- tables
@@ -245,7 +266,7 @@ def paper_cells(row: PaperRow) -> list[str]:
 def paper_rows_for(connectors: Sequence[str]) -> list[PaperRow]:
     """The paper's rows for these connectors, and its overall rows when any connector is in-domain."""
     rows = [r for c in connectors for r in paper_reference.rows_for(c)]
-    if any(c in paper_reference.IN_DOMAIN for c in connectors):
+    if set(connectors) & set(paper_reference.connectors_of("in")):
         rows += paper_reference.rows_for(None)
     return rows
 
@@ -515,8 +536,8 @@ DEFINITIONS = ("Fz is the recorded wrench z force, tared at episode start, + whe
                "Window: the whole episode, first to last wrench stamp. F̄z: trapezoid integral of Fz over time "
                "divided by the duration. Fz^max: largest Fz sample. T̄s: first wrench stamp to success, over "
                "successful episodes. S = N_succ / N_eps over episodes of known outcome. Outcome from the "
-               "episode's metadata, else the run's episodes.toml (outcome or mated height), else unknown. "
-               "See cdp_data/metrics.py.")
+               "episode's metadata, else the episodes.toml beside it, else its outcome topic, else a mated height "
+               "(the episode's, the episodes.toml's or the robot settings'), else unknown. See cdp_data/metrics.py.")
 
 _CSS = ("body{font-family:sans-serif;margin:2em;max-width:1400px}table{border-collapse:collapse;margin:0.5em 0}"
         "td,th{border:1px solid #ccc;padding:2px 8px;font-size:13px;text-align:right}"

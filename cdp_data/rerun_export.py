@@ -38,7 +38,9 @@ import rerun.blueprint as rrb
 
 from cdp_data.mcap_reader import Episode, ImageSeries
 from cdp_data.metrics import EpisodeMetrics
-from cdp_data.segment import UnsegmentableEpisode, segment_episode
+from cdp_data.robot import DEFAULT_SETTINGS, RobotSettings
+from cdp_data.segment import UnsegmentableEpisode
+from cdp_sim.config import POLICY_RATE_HZ
 
 TIMELINE = "sensor_time"
 APPLICATION_ID = "contactdp"
@@ -76,8 +78,11 @@ def _set_time(rec: rr.RecordingStream, stamp_ns: int) -> None:
     rec.set_time(TIMELINE, timestamp=np.datetime64(int(stamp_ns), "ns"))
 
 
-def export_episode(episode: Episode, path: str | Path, metrics: EpisodeMetrics | None = None) -> Path:
-    """Write ``episode`` to ``path`` as one Rerun recording with the layout of ``blueprint()``."""
+def export_episode(episode: Episode, path: str | Path, metrics: EpisodeMetrics | None = None,
+                   settings: RobotSettings = DEFAULT_SETTINGS, sidecar: dict | None = None) -> Path:
+    """Write ``episode`` to ``path`` as one Rerun recording with the layout of ``blueprint()``; its phases are
+    segmented with the robot's ``settings`` (and the episode's ``sidecar`` facts), as the report's and
+    cdp-segment's are."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     recording_id = hashlib.sha256(str(episode.path.resolve()).encode()).hexdigest()[:32]
@@ -89,7 +94,7 @@ def export_episode(episode: Episode, path: str | Path, metrics: EpisodeMetrics |
     with rec:
         _log_images(rec, episode)
         _log_series(rec, episode)
-        _log_phase(rec, episode)
+        _log_phase(rec, episode, settings, sidecar)
         _log_outcome(rec, episode, metrics)
     return path
 
@@ -145,21 +150,17 @@ def _log_series(rec: rr.RecordingStream, episode: Episode) -> None:
         rec.log(f"world/{name}", rr.Points3D.from_fields(radii=0.0004, colors=color, labels=name), static=True)
 
 
-def _log_phase(rec: rr.RecordingStream, episode: Episode) -> None:
+def _log_phase(rec: rr.RecordingStream, episode: Episode, settings: RobotSettings, sidecar: dict | None) -> None:
     """Phases as segmented from force and position (as cdp-segment labels them), so rollouts and
     real bags get them too; an episode that never touched the socket has none."""
     try:
-        seg = segment_episode(episode, 10.0)
+        phases = settings.segment(episode, POLICY_RATE_HZ, sidecar).labels
     except (UnsegmentableEpisode, KeyError):
         return
-    previous = None
-    for stamp, phase in zip(seg.times_ns, seg.phases, strict=True):
-        if phase == previous:
-            continue
+    for stamp, phase in phases.changes():
         _set_time(rec, stamp)
         rec.log("phase", rr.StateChange(state=phase))
         rec.log("events", rr.TextLog(f"phase: {phase}", level="INFO"))
-        previous = phase
 
 
 def _log_outcome(rec: rr.RecordingStream, episode: Episode, metrics: EpisodeMetrics | None) -> None:

@@ -2,8 +2,11 @@
 
 approach   until Fz exceeds z_th^1 (contact),
 alignment  until Fz drops below z_th^2 after contact,
-insertion  until the TCP passes the mated height z_th (``z_r < z_th``) or the episode ends,
+insertion  until the TCP is mated (``is_mated``: ``z_r < z_th + mated_margin_m``) or the episode ends,
 then the episode's outcome (``success`` / ``failure``) labels its terminal step.
+
+``is_mated`` is the project's one definition of a mated plug seen from the TCP: the report's
+success-by-height rule (``cdp_data.metrics``) uses it too.
 
 The phase machine runs on the synchronized steps (the control steps at which a controller decides),
 as the demonstrator does, so the labels mean "the phase decided from the observation at this step".
@@ -24,6 +27,13 @@ from cdp_sim.demonstrator import DemonstratorConfig
 
 PHASE_NAMES = ("approach", "alignment", "insertion", "success", "failure")
 _DEMO = DemonstratorConfig()
+MATED_MARGIN_M = _DEMO.mated_margin_m
+
+
+def is_mated(tcp_z_m, mated_tcp_z_m: float, margin_m: float = MATED_MARGIN_M):
+    """Whether the TCP height (a number or an array, m) is that of a mated plug: below the mated height plus
+    the margin, as the demonstrator ends its insertion."""
+    return np.asarray(tcp_z_m) < float(mated_tcp_z_m) + margin_m
 
 
 @dataclass(frozen=True)
@@ -33,7 +43,7 @@ class SegmentConfig:
     # z_th: TCP height of a mated plug; None takes the episode's own (sim logs record it), else the
     # insertion phase runs to the end of the episode.
     mated_tcp_z_m: float | None = None
-    mated_margin_m: float = _DEMO.mated_margin_m
+    mated_margin_m: float = MATED_MARGIN_M
     filter_window_s: float = _DEMO.force_filter_window_s
     debounce_steps: int = 1
 
@@ -42,6 +52,24 @@ class SegmentConfig:
             raise ValueError("segment: release_force_n must be below contact_force_n (hysteresis)")
         if self.debounce_steps < 1 or self.filter_window_s < 0:
             raise ValueError("segment: need debounce_steps >= 1 and filter_window_s >= 0")
+
+
+@dataclass(frozen=True)
+class PhaseLabels:
+    """The phase of each step, without the episode's streams: small enough to keep for every episode of a report."""
+
+    times_ns: np.ndarray
+    phases: list[str]
+
+    def at(self, times_ns: np.ndarray) -> list[str]:
+        """The phase in effect at each of ``times_ns``."""
+        index = np.clip(np.searchsorted(self.times_ns, times_ns, side="right") - 1, 0, len(self.phases) - 1)
+        return [self.phases[i] for i in index]
+
+    def changes(self) -> list[tuple[int, str]]:
+        """(first step's time, phase) of each phase in turn."""
+        return [(int(t), p) for k, (t, p) in enumerate(zip(self.times_ns, self.phases, strict=True))
+                if k == 0 or p != self.phases[k - 1]]
 
 
 class UnsegmentableEpisode(ValueError):
@@ -56,10 +84,15 @@ class Segmentation:
     release_ns: int | None
     mated_ns: int | None
     facts: dict = field(default_factory=dict)
+    warnings: list[str] = field(default_factory=list)  # labels that are likely wrong, and why
 
     @property
     def times_ns(self) -> np.ndarray:
         return self.steps.times_ns
+
+    @property
+    def labels(self) -> PhaseLabels:
+        return PhaseLabels(self.steps.times_ns, list(self.phases))
 
     def first_step(self, phase: str) -> int:
         """Index of the first step in ``phase``, or the number of steps if the phase never starts."""
@@ -77,7 +110,10 @@ def step_force_z(episode: Episode, times_ns: np.ndarray, window_s: float) -> np.
     return np.array([np.median(fz[a:max(b, a + 1)]) for a, b in zip(lo, hi, strict=True)])
 
 
-def segment_episode(episode: Episode, rate_hz: float, cfg: SegmentConfig = SegmentConfig()) -> Segmentation:
+def segment_episode(episode: Episode, rate_hz: float, cfg: SegmentConfig = SegmentConfig(),
+                    outcome: str | None = None) -> Segmentation:
+    """The phase of each step at ``rate_hz``. ``outcome`` labels the terminal step; None takes the episode
+    metadata's (``cdp_data.metrics.judge_outcome`` gives the outcome every tool agrees on)."""
     steps = episode.synchronized(rate_hz)
     times = steps.times_ns
     fz = step_force_z(episode, times, cfg.filter_window_s)
@@ -88,15 +124,22 @@ def segment_episode(episode: Episode, rate_hz: float, cfg: SegmentConfig = Segme
     for k in range(len(times)):
         switch = ((phase == "approach" and fz[k] > cfg.contact_force_n)
                   or (phase == "alignment" and fz[k] < cfg.release_force_n)
-                  or (phase == "insertion" and mated_z is not None and tcp_z[k] < float(mated_z) + cfg.mated_margin_m))
+                  or (phase == "insertion" and mated_z is not None
+                      and is_mated(tcp_z[k], mated_z, cfg.mated_margin_m)))
         held = held + 1 if switch else 0
         if held >= cfg.debounce_steps:
             phase = {"approach": "alignment", "alignment": "insertion", "insertion": "success"}[phase]
             held = 0
         phases.append(phase)
     if "alignment" not in phases:
-        raise UnsegmentableEpisode(f"never touched the socket (Fz never exceeded z_th1 = {cfg.contact_force_n} N)")
-    outcome = episode.metadata.get("outcome")
+        raise UnsegmentableEpisode(f"never touched the socket (Fz never exceeded z_th1 = {cfg.contact_force_n} N)"
+                                   f"{_sign_hint(fz, cfg)}")
+    warnings = []
+    if "insertion" not in phases:
+        after = fz[phases.index("alignment"):]
+        warnings.append(f"alignment never ended: Fz never fell below z_th2 = {cfg.release_force_n} N after the "
+                        f"contact (lowest {after.min():.2f} N); is z_th2 above this robot's insertion force?")
+    outcome = outcome if outcome is not None else episode.metadata.get("outcome")
     if outcome in ("success", "failure"):
         phases[-1] = outcome
 
@@ -112,7 +155,18 @@ def segment_episode(episode: Episode, rate_hz: float, cfg: SegmentConfig = Segme
         "fz_mean_n": float(np.mean(wrench.values[:, 2])),
         "fz_max_n": float(np.max(wrench.values[:, 2])),
     }
-    return Segmentation(steps, phases, first_time("alignment"), first_time("insertion"), first_time("success"), facts)
+    return Segmentation(steps, phases, first_time("alignment"), first_time("insertion"), first_time("success"), facts,
+                        warnings)
+
+
+def _sign_hint(fz: np.ndarray, cfg: SegmentConfig) -> str:
+    """What the filtered Fz did instead; a strongly negative one is a sensor whose z points the other way."""
+    lo, hi = float(fz.min()), float(fz.max())
+    spans = f"; its filtered Fz spans {lo:.2f} to {hi:.2f} N"
+    if -lo > cfg.contact_force_n and -lo > 2 * max(hi, 0.0):
+        return (f"{spans}, negative when pressing: map the sensor's axes onto the contract's, e.g. "
+                "axes = [\"x\", \"-y\", \"-z\"] in the robot's [topics.wrench] table")
+    return spans
 
 
 @dataclass

@@ -11,7 +11,9 @@ Columns follow LeRobot's naming. Images are stored encoded: the wrist camera as 
 in the episode (not re-encoded), tactile pads as PNG (lossless, because the policy subtracts the
 first frame). Vectors are fixed-size lists of float32. ``privileged.plug_in_hand`` is the simulator's
 ground truth of where the plug tip sits in the gripper (a training target, never a policy input);
-it is NaN for episodes that do not record it, such as real robots' bags. Adding episodes writes new
+it is NaN for episodes that do not record it, such as real robots' bags. A bag without an action
+topic gets the increments of consecutive target (else TCP) poses as actions, and one without target
+poses its TCP as the state's target (``action_source``; cdp-segment says so). Adding episodes writes new
 files only, never one the manifest lists; the manifest is replaced atomically last, so an interrupted
 run leaves the previous dataset as it was. An episode whose images differ in size from the
 dataset's is refused (``IncompatibleEpisode``), and so is a directory that is not a dataset.
@@ -32,15 +34,16 @@ import pyarrow.parquet as pq
 from cdp_data.errors import DatasetError, IncompatibleEpisode
 from cdp_data.mcap_reader import Episode, SynchronizedSteps
 from cdp_data.segment import Segmentation
+from cdp_sim.sensors import TACTILE_FINGERS
 
 SCHEMA_VERSION = 1
 MANIFEST = "manifest.json"
 WRIST = "observation.images.wrist"
-TACTILE = ("observation.images.tactile_left", "observation.images.tactile_right")
+TACTILE = tuple(f"observation.images.tactile_{finger}" for finger in TACTILE_FINGERS)
 VECTOR_FEATURES = {"observation.wrench": 6, "observation.state": 6, "action": 3}
 PLUG_IN_HAND = "privileged.plug_in_hand"
-IMAGE_SOURCES = {WRIST: ("wrist_image", "jpeg"), TACTILE[0]: ("tactile_left_image", "png"),
-                 TACTILE[1]: ("tactile_right_image", "png")}
+IMAGE_SOURCES = {WRIST: ("wrist_image", "jpeg"),
+                 **{f"observation.images.tactile_{f}": (f"tactile_{f}_image", "png") for f in TACTILE_FINGERS}}
 ROW_GROUP_ROWS = 256
 
 
@@ -71,21 +74,28 @@ def _encoded_frames(episode: Episode, steps: SynchronizedSteps, key: str, fmt: s
     return out
 
 
+ACTION_SOURCES = ("action", "target_pose", "tcp_pose")
+
+
+def action_source(episode: Episode) -> str:
+    """Where an episode's actions come from: its action stream; in a bag without one, the increments of
+    consecutive virtual targets, else of consecutive measured TCP poses (what the arm did, not what it was told)."""
+    return next(key for key in ACTION_SOURCES if key in episode.series)
+
+
 def _actions(episode: Episode, steps: SynchronizedSteps) -> np.ndarray:
-    """The increment commanded at each step; zero after the last command (the final observation).
-    A bag without an action channel gets the increments of its virtual target instead."""
+    """The increment commanded at each step; zero after the last command (the final observation)."""
     times = steps.times_ns
-    if "action" in episode.series:
+    source = action_source(episode)
+    if source == "action":
         action = episode.series["action"]
         values = steps.values("action").copy()
         values[times < action.stamps_ns[0]] = 0.0
         period = np.median(np.diff(times)) if len(times) > 1 else 0
         values[times > action.stamps_ns[-1] + period / 2] = 0.0
         return values
-    if "target_pose" in episode.series:
-        target = steps.values("target_pose")
-        return np.vstack([np.diff(target, axis=0), np.zeros((1, 3))])
-    return np.zeros((len(times), 3))
+    poses = steps.values(source)
+    return np.vstack([np.diff(poses, axis=0), np.zeros((1, 3))])
 
 
 def episode_columns(episode: Episode, seg: Segmentation, image_features: list[str]) -> dict[str, list | np.ndarray]:
