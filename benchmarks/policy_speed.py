@@ -21,10 +21,10 @@ from collections.abc import Callable
 
 import torch
 
+from cdp_data.modalities import MODALITY_SETS
 from cdp_train.configuration import PolicyConfig
 from cdp_train.modeling import DiffusionPolicy, make_optimizer
 
-MODALITY_SETS = ({"vision"}, {"vision", "force"}, {"vision", "force", "tactile"})
 STATS = {"action": {"min": [-1e-3] * 3, "max": [1e-3] * 3},
          "observation.wrench": {"mean": [0.0] * 6, "std": [2.0] * 6}}
 
@@ -116,9 +116,9 @@ def main() -> None:
     torch.set_num_threads(args.threads)
 
     chunk, train = {}, {}
-    for modalities in MODALITY_SETS:
+    for modality_set in MODALITY_SETS.values():
         torch.manual_seed(0)
-        cfg = PolicyConfig.preset("cpu", modalities=modalities)
+        cfg = PolicyConfig.preset("cpu", modalities=frozenset(modality_set.modalities))
         policy = DiffusionPolicy(cfg, STATS).eval()
         chunk[cfg.modality_label] = bench_chunk(policy, args.chunk_iters, not args.no_compile)
         if not args.skip_train:

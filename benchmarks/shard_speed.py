@@ -65,7 +65,7 @@ from cdp_data.mcap_reader import read_episode
 from cdp_data.segment import SegmentConfig, UnsegmentableEpisode, segment_episode
 from cdp_data.shards import TACTILE, WRIST, ShardWriter
 from cdp_data.topics import DEFAULT_TOPIC_MAP
-from cdp_sim.config import SimConfig
+from cdp_sim.config import POLICY_RATE_HZ, SimConfig
 
 GOAL_SHARDS_OVER_RAW = 0.5
 BATCH_SIZE = 64
@@ -323,7 +323,8 @@ def main() -> None:
     parser.add_argument("--windows", type=int, default=1000, help="random ds[i] fetches per repeat (default 1000)")
     parser.add_argument("--batches", type=int, default=4,
                         help=f"DataLoader batches of {BATCH_SIZE} timed per repeat, after the first (default 4)")
-    parser.add_argument("--rate", type=float, default=10.0, help="shard rows per second, as cdp-segment --rate")
+    parser.add_argument("--rate", type=float, default=POLICY_RATE_HZ,
+                        help="shard rows per second, as cdp-segment --rate")
     parser.add_argument("--tmpdir", default=None, help="where the temp dir of files goes (default: the system's)")
     parser.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
     args = parser.parse_args()

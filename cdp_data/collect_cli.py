@@ -10,7 +10,7 @@ from typing import TYPE_CHECKING
 
 import click
 
-from cdp_data.controllers import ControllerError, available_controllers
+from cdp_data.controllers import ControllerError, registered
 from cdp_data.errors import EpisodeFileError
 from cdp_sim.config import SimConfig, load_sim_config
 from cdp_sim.connectors import load_connector, shipped_connector_names
@@ -57,9 +57,7 @@ def main(connectors: str, episodes: int, seed: int, out: Path, workers: int, con
         cfg = load_sim_config(config_path) if config_path else SimConfig()
         for name in names:
             load_connector(name)
-        known = available_controllers()
-        if controller.partition(":")[0] not in known:
-            raise ControllerError(f"unknown controller '{controller}' (available: {', '.join(known)})")
+        registered(controller)
         _collect(names, episodes, seed, out, workers, controller, cfg, strip_path)
     except (ConfigError, ControllerError, EpisodeFileError, OSError) as err:
         _fail(str(err))

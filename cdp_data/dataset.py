@@ -2,11 +2,11 @@
 
 Each item holds ``n_obs_steps`` observations ending at a frame and ``horizon`` actions starting at
 the first of them (as in Diffusion Policy), edge-padded at episode boundaries; ``action_is_pad``
-marks the padded actions. Window index arrays are computed once; images stay encoded in memory and
-are decoded when an item is fetched. Tactile items come with ``…_reference``: the episode's first
-tactile frame, for the policy's o(t) − o(0). Where the dataset has the simulator's
-``privileged.plug_in_hand``, items carry it for the observation steps, with the episode's first
-value as its ``…_reference`` (an auxiliary training target).
+marks the padded actions, which the policy's loss leaves out. Window index arrays are computed once;
+images stay encoded in memory and are decoded when an item is fetched. Tactile items come with
+``…_reference``: the episode's first tactile frame, for the policy's o(t) − o(0). Where the dataset
+has the simulator's ``privileged.plug_in_hand``, items carry it for the observation steps, with the
+episode's first value as its ``…_reference`` (an auxiliary training target).
 
 Opening a dataset checks everything short of decoding the images, so that a bad file stops a run
 before its first batch, not after an epoch: the manifest's structure; that every shard is readable

@@ -10,9 +10,13 @@ episodes are far shorter, so these are a reference for trends, not targets.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field
 
-# The paper's connector names → our connector specs (cdp_sim/connectors/*.toml).
+from cdp_data.modalities import CONTACTDP, VISION_DP, VISION_FORCE
+from cdp_sim.connectors import load_connector, shipped_connector_names
+
+# The paper's connector names → our connector specs (cdp_sim/connectors/*.toml), in the paper's order.
 CONNECTORS = {
     "6-pos": "te_mini_umnl_6",
     "15-pos": "te_umnl_15",
@@ -21,7 +25,6 @@ CONNECTORS = {
     "6-pos white Molex": "molex_6",
     "USB connector": "usb_a",
 }
-IN_DOMAIN = ("te_mini_umnl_6", "te_umnl_15", "te_mini_umnl_4")
 METRICS = ("success_rate", "completion_time_s", "mean_fz_all_n", "mean_fz_success_n", "peak_fz_all_n",
            "peak_fz_success_n")
 
@@ -44,40 +47,49 @@ class PaperRow:
         return f"paper {self.table}: {self.method}"
 
 
+@functools.cache
+def connectors_of(domain: str) -> tuple[str, ...]:
+    """The shipped connectors of a domain ("in": trained on, "out": held out) as their files' ``domain`` says:
+    those the paper names in its order, then any other by name."""
+    order = list(CONNECTORS.values())
+    names = [name for name in shipped_connector_names() if load_connector(name).domain == domain]
+    return tuple(sorted(names, key=lambda name: (order.index(name) if name in order else len(order), name)))
+
+
 def _ablation(method: str, rows: dict[str, tuple[float, ...]]) -> list[PaperRow]:
     return [PaperRow("I", method, CONNECTORS[name], *values) for name, values in rows.items()]
 
 
 PAPER_ROWS: tuple[PaperRow, ...] = (
-    *_ablation("V", {
+    *_ablation(VISION_DP.short_label, {
         "6-pos": (0.657, 39.696, 4.4052, 4.1888, 12.2156, 12.1275),
         "15-pos": (0.704, 25.097, 0.7136, 0.7096, 2.5376, 2.4724),
         "4-pos": (0.400, 24.291, 5.6305, 1.1236, 13.5676, 3.6785),
     }),
-    *_ablation("V+F", {
+    *_ablation(VISION_FORCE.short_label, {
         "6-pos": (0.874, 25.488, 1.8495, 1.9837, 4.4144, 4.7361),
         "15-pos": (0.932, 21.123, 0.4037, 0.4143, 1.3513, 1.3852),
         "4-pos": (0.890, 29.932, 2.4673, 2.7333, 6.2865, 6.9468),
     }),
-    *_ablation("V+F+T", {
+    *_ablation(CONTACTDP.short_label, {
         "6-pos": (0.977, 27.402, 2.3926, 2.4186, 5.1544, 5.2360),
         "15-pos": (1.000, 21.755, 1.3385, 1.3385, 3.5722, 3.5722),
         "4-pos": (0.958, 28.739, 1.9020, 1.7425, 5.2633, 4.9548),
     }),
-    PaperRow("II", "Vision-based DP", None, 0.587, 29.67, 3.58, 2.00, 9.43, 6.09,
+    PaperRow("II", VISION_DP.method, None, 0.587, 29.67, 3.58, 2.00, 9.43, 6.09,
              std={"completion_time_s": 7.07, "mean_fz_all_n": 2.09, "mean_fz_success_n": 1.55,
                   "peak_fz_all_n": 4.91, "peak_fz_success_n": 4.29}),
-    PaperRow("II", "ContactDP", None, 0.978, 25.97, 1.88, 1.83, 4.66, 4.59,
+    PaperRow("II", CONTACTDP.method, None, 0.978, 25.97, 1.88, 1.83, 4.66, 4.59,
              std={"completion_time_s": 3.03, "mean_fz_all_n": 0.43, "mean_fz_success_n": 0.45,
                   "peak_fz_all_n": 0.77, "peak_fz_success_n": 0.73}),
-    PaperRow("III", "ContactDP, 0 demos", "molex_6", 0.357, 26.761, 1.4561, 1.3252, 3.9760, 4.1022),
-    PaperRow("III", "ContactDP, 10 demos", "molex_6", 0.900, 24.299, 0.9018, 0.8328, 3.1159, 3.0271),
-    PaperRow("IV", "Vision-based DP", "te_micro_mnl_6_black", 0.033),
-    PaperRow("IV", "ContactDP", "te_micro_mnl_6_black", 0.286),
-    PaperRow("IV", "Vision-based DP", "molex_6", 0.0),
-    PaperRow("IV", "ContactDP", "molex_6", 0.357),
-    PaperRow("IV", "Vision-based DP", "usb_a", 0.477),
-    PaperRow("IV", "ContactDP", "usb_a", 0.667),
+    PaperRow("III", f"{CONTACTDP.method}, 0 demos", "molex_6", 0.357, 26.761, 1.4561, 1.3252, 3.9760, 4.1022),
+    PaperRow("III", f"{CONTACTDP.method}, 10 demos", "molex_6", 0.900, 24.299, 0.9018, 0.8328, 3.1159, 3.0271),
+    PaperRow("IV", VISION_DP.method, "te_micro_mnl_6_black", 0.033),
+    PaperRow("IV", CONTACTDP.method, "te_micro_mnl_6_black", 0.286),
+    PaperRow("IV", VISION_DP.method, "molex_6", 0.0),
+    PaperRow("IV", CONTACTDP.method, "molex_6", 0.357),
+    PaperRow("IV", VISION_DP.method, "usb_a", 0.477),
+    PaperRow("IV", CONTACTDP.method, "usb_a", 0.667),
 )
 
 

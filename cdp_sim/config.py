@@ -11,6 +11,9 @@ from pathlib import Path
 
 from cdp_sim.tomlconfig import dataclass_from_dict, read_toml
 
+# High-level (dx, dy, dz) increments per second: the policy's step rate, also the rate of a dataset's rows.
+POLICY_RATE_HZ = 10.0
+
 
 @dataclass(frozen=True)
 class PhysicsConfig:
@@ -53,7 +56,7 @@ class ControllerConfig:
     stiffness_z_n_per_m: float = 300.0  # compliant: pressing the target 1 cm below gives 3 N
     damping_ratio: float = 1.0
     controller_rate_hz: float = 500.0  # target interpolation and wrench sampling
-    policy_rate_hz: float = 10.0  # rate of high-level (dx, dy, dz) increments
+    policy_rate_hz: float = POLICY_RATE_HZ
     max_increment_m: float = 0.002  # per policy step and axis
     max_target_lead_z_m: float = 0.03  # the target may not run further than this below the hand
     carriage_mass_kg: float = 1.0

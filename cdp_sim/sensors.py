@@ -15,6 +15,7 @@ import numpy as np
 from cdp_sim.config import CameraConfig, NoiseConfig, TactileConfig
 from cdp_sim.scene import PLUG_GROUP
 
+TACTILE_FINGERS = ("left", "right")  # the gripper fingers, each with a GelSight pad
 MARKER_CONTRAST = 0.7  # a marker's centre transmits 30 % of the light
 
 

@@ -10,6 +10,7 @@ A checkpoint is a directory:
 
 from __future__ import annotations
 
+import hashlib
 import json
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -168,6 +169,17 @@ def load_policy(directory: Path | str, *, config: PolicyConfig | None = None,
         _check_state_dict(ema_path, ema_state, dict(policy.named_parameters()))
         policy.load_state_dict(ema_state, strict=False)
     return policy.to(device).eval()
+
+
+def weights_digest(directory: Path | str) -> str:
+    """16 hex digits of SHA-256 over the checkpoint's weight files: another digest means other weights."""
+    digest = hashlib.sha256()
+    for name in (MODEL_FILE, EMA_FILE):
+        path = Path(directory) / name
+        if path.is_file():
+            with path.open("rb") as f:
+                digest.update(name.encode() + hashlib.file_digest(f, "sha256").digest())
+    return digest.hexdigest()[:16]
 
 
 def load_weights(directory: Path | str, policy: DiffusionPolicy) -> None:

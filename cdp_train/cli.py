@@ -12,6 +12,7 @@ from pathlib import Path
 import click
 
 from cdp_data.dataset import DatasetError
+from cdp_data.modalities import CONTACTDP
 from cdp_train.checkpoint import CheckpointError
 from cdp_train.configuration import MODALITIES, PRESETS, PolicyConfig, PolicyConfigError, checked_value
 from cdp_train.train import BatchEta, TrainConfig, TrainingError, run_exists, train
@@ -38,7 +39,7 @@ class _Progress:
 
 @click.command()
 @click.option("--dataset", type=click.Path(exists=True, file_okay=False, path_type=Path), required=True)
-@click.option("--modalities", default="vision,force,tactile", show_default=True,
+@click.option("--modalities", default=",".join(CONTACTDP.modalities), show_default=True,
               help=f"Comma-separated subset of {', '.join(sorted(MODALITIES))}; 'vision' alone is the DP baseline.")
 @click.option("--preset", type=click.Choice(PRESETS), default="cpu", show_default=True)
 @click.option("--epochs", default=10, show_default=True, type=click.IntRange(min=1))

@@ -16,14 +16,19 @@ import typing
 from dataclasses import dataclass, field, fields
 from typing import Any, Literal
 
-MODALITIES = frozenset({"vision", "force", "tactile", "state"})
+from cdp_data import modalities
+from cdp_sim.sensors import TACTILE_FINGERS
+
+MODALITIES = frozenset(modalities.MODALITIES)
 WRENCH_DIM = 6  # (fx, fy, fz) in N, (tx, ty, tz) in N·m
 TIMESTEP_SPACINGS = ("linspace", "leading", "trailing")
 PREDICTION_TYPES = ("epsilon", "sample")  # what the denoiser regresses: the added noise, or the clean actions
 PRESETS = ("paper", "cpu")
 BETA_SCHEDULES = ("linear", "scaled_linear", "squaredcos_cap_v2")  # the ones both DDPM and DDIM schedulers take
 # Integer fields for which 0 means "none"; every other integer (also inside tuples) is a size or count >= 1.
-ZERO_ALLOWED = frozenset({"wrench_window", "state_dim", "ema_update_after_step", "lr_warmup_steps"})
+ZERO_ALLOWED = frozenset({"state_dim", "ema_update_after_step", "lr_warmup_steps"})
+# Fields of older checkpoints' configs, and the value each had when it changed nothing (the only one they hold).
+REMOVED_FIELDS = {"wrench_window": 0}
 
 Normalization = Literal["mean_std", "min_max"]
 
@@ -87,7 +92,7 @@ def _describe(kind: Any, at_least: int = 1, plural: bool = False) -> str:
 
 @dataclass(frozen=True)
 class PolicyConfig:
-    modalities: frozenset[str] = field(default_factory=lambda: frozenset({"vision", "force", "tactile"}))
+    modalities: frozenset[str] = field(default_factory=lambda: frozenset(modalities.CONTACTDP.modalities))
 
     # Temporal structure (paper: H = 16, n_obs_steps = 2, n_action_steps = 8, actions are dx, dy, dz in m).
     horizon: int = 16
@@ -109,13 +114,12 @@ class PolicyConfig:
 
     # Tactile (frame minus the episode's first frame) -> ResNet-18 with GroupNorm.
     tactile_image_shape: tuple[int, int] = (224, 224)
-    tactile_fingers: tuple[str, ...] = ("left", "right")
+    tactile_fingers: tuple[str, ...] = TACTILE_FINGERS
     tactile_width: int = 64  # channels of the first ResNet stage; torchvision's resnet18 is 64
     tactile_shared: bool = True  # one encoder for all fingers, or one per finger
     tactile_group_channels: int = 16  # channels per GroupNorm group (as robomimic's BN -> GN swap)
 
-    # Wrist force-torque over the obs steps (+ optional high-rate window) -> MLP.
-    wrench_window: int = 0  # extra high-rate F/T samples before the newest obs step; 0 = none
+    # Wrist force-torque over the obs steps -> MLP.
     force_mlp_dims: tuple[int, ...] = (256, 256)
     wrench_normalization: Normalization = "mean_std"
     # Training-time Gaussian noise on the contact inputs (0 = off), against memorising episodes by them:
@@ -246,7 +250,7 @@ class PolicyConfig:
     @property
     def modality_label(self) -> str:
         """'vision+force+tactile' style name, in a fixed order, for tables and run names."""
-        return "+".join(m for m in ("vision", "force", "tactile", "state") if m in self.modalities)
+        return modalities.modality_set_name(self.modalities)
 
     def input_features(self) -> dict[str, tuple[int, ...]]:
         """Batch keys this config reads and their per-sample shapes (the dataset schema it expects)."""
@@ -259,8 +263,6 @@ class PolicyConfig:
                 feats[f"observation.images.tactile_{finger}_reference"] = (3, *self.tactile_image_shape)
         if self.uses("force"):
             feats["observation.wrench"] = (self.n_obs_steps, WRENCH_DIM)
-            if self.wrench_window:
-                feats["observation.wrench_window"] = (self.wrench_window, WRENCH_DIM)
         if self.uses("state"):
             feats["observation.state"] = (self.n_obs_steps, self.state_dim)
         return feats
@@ -280,6 +282,7 @@ class PolicyConfig:
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> PolicyConfig:
+        data = {k: v for k, v in data.items() if not (k in REMOVED_FIELDS and v == REMOVED_FIELDS[k])}
         known = {f.name for f in fields(cls)}
         unknown = sorted(set(data) - known)
         if unknown:

@@ -228,8 +228,7 @@ class ObservationEncoder(nn.Module):
             self.tactile = TactileEncoder(config)
             self.out_dim += self.k * self.tactile.out_dim
         if config.uses("force"):
-            n_samples = config.n_obs_steps + config.wrench_window
-            self.force = mlp(n_samples * WRENCH_DIM, config.force_mlp_dims)
+            self.force = mlp(config.n_obs_steps * WRENCH_DIM, config.force_mlp_dims)
             self.out_dim += config.force_mlp_dims[-1]
         if config.uses("state"):
             self.state = mlp(config.n_obs_steps * config.state_dim, config.state_mlp_dims)
@@ -266,11 +265,8 @@ class ObservationEncoder(nn.Module):
             feats["tactile"] = self.tactile(diffs).reshape(b, -1)
         if self.force is not None:
             key = "observation.wrench"
-            wrench = [_require(batch, key, feature_shapes[key])]
-            if cfg.wrench_window:
-                key = "observation.wrench_window"
-                wrench.append(_require(batch, key, feature_shapes[key]))
-            feats["force"] = self.force(_jitter(torch.cat(wrench, dim=1).flatten(1), cfg.wrench_augment_std, augment))
+            wrench = _require(batch, key, feature_shapes[key])
+            feats["force"] = self.force(_jitter(wrench.flatten(1), cfg.wrench_augment_std, augment))
         if self.state is not None:
             key = "observation.state"
             feats["state"] = self.state(_require(batch, key, feature_shapes[key]).flatten(1))
@@ -448,13 +444,11 @@ class DiffusionPolicy(nn.Module):
         self._inference = _InferenceSetup()
 
     def _normalized_inputs(self, batch: Batch) -> dict[str, Tensor]:
-        """The batch with wrench (and its high-rate window) and state normalised; other keys as they are."""
+        """The batch with wrench and state normalised; other keys as they are."""
         normalized = dict(batch)
-        for key, stats_key in (("observation.wrench", "observation.wrench"),
-                               ("observation.wrench_window", "observation.wrench"),
-                               ("observation.state", "observation.state")):
-            if key in batch and stats_key in self.stats:
-                normalized[key] = self.normalizer.normalize(stats_key, batch[key])
+        for key in ("observation.wrench", "observation.state"):
+            if key in batch and key in self.stats:
+                normalized[key] = self.normalizer.normalize(key, batch[key])
         return normalized
 
     def encode_observations(self, batch: Batch, augment: bool = False) -> Tensor:
@@ -462,8 +456,9 @@ class DiffusionPolicy(nn.Module):
         return self.obs_encoder(self._normalized_inputs(batch), augment)
 
     def compute_loss(self, batch: Batch) -> Tensor:
-        """Denoising MSE at a random diffusion step (on the noise or the clean actions, as configured);
-        in train mode with random crops, plus the weighted tactile pose loss where configured."""
+        """Denoising MSE at a random diffusion step (on the noise or the clean actions, as configured), over the
+        steps that ``action_is_pad`` does not mark as padding where the batch has it; in train mode with random
+        crops, plus the weighted tactile pose loss where configured."""
         cfg = self.config
         actions = _require(batch, "action", (cfg.horizon, cfg.action_dim))
         target = self.normalizer.normalize("action", actions)
@@ -472,7 +467,15 @@ class DiffusionPolicy(nn.Module):
         noise = torch.randn_like(target)
         t = torch.randint(0, cfg.num_train_timesteps, (target.shape[0],), device=target.device)
         noisy = self.noise_scheduler.add_noise(target, noise, t)
-        loss = F.mse_loss(self.unet(noisy, t, cond), noise if cfg.prediction_type == "epsilon" else target)
+        squared = F.mse_loss(self.unet(noisy, t, cond), noise if cfg.prediction_type == "epsilon" else target,
+                             reduction="none")
+        if "action_is_pad" in batch:
+            # A padded step repeats an episode's first or last action, never taken there. LeRobot zeroes such
+            # steps; the mean over the real ones keeps the loss the MSE it is on a batch without padding.
+            real = ~_require(batch, "action_is_pad", (cfg.horizon,)).unsqueeze(-1)
+            loss = (squared * real).sum() / (real.sum() * cfg.action_dim).clamp_min(1)
+        else:
+            loss = squared.mean()
         if cfg.tactile_pose_loss_weight > 0 and self.training:
             loss = loss + cfg.tactile_pose_loss_weight * self.tactile_pose_loss(batch, feats["tactile"], tactile_kept)
         return loss

@@ -18,9 +18,18 @@ import cv2
 import numpy as np
 import torch
 
+from cdp_data.controllers import ControllerSpec
 from cdp_data.recorder import JPEG_QUALITY
 from cdp_sim.demonstrator import DemonstratorStep, ScriptedDemonstrator, make_scripted_controller
-from cdp_train.checkpoint import CheckpointError, load_policy
+from cdp_train.checkpoint import (
+    CONFIG_FILE,
+    EMA_FILE,
+    MODEL_FILE,
+    STATS_FILE,
+    CheckpointError,
+    load_policy,
+    weights_digest,
+)
 from cdp_train.modeling import DiffusionPolicy
 
 
@@ -37,7 +46,7 @@ class PolicyController:
     name = "policy"
 
     def __init__(self, policy: DiffusionPolicy, checkpoint: str = "", seed: int = 0,
-                 zeroed: frozenset[str] = frozenset(), action_steps: int | None = None):
+                 zeroed: frozenset[str] = frozenset(), action_steps: int | None = None, weights: str = ""):
         self.policy = policy.eval()
         self.config = policy.config
         # Inputs replaced by zeros, for ablations: "force" (no wrench), "tactile" (no pad change).
@@ -52,6 +61,9 @@ class PolicyController:
         if not 1 <= self.action_steps <= self.config.max_action_steps:
             raise ValueError(f"action_steps must be in 1..{self.config.max_action_steps}, got {self.action_steps}")
         self.checkpoint = checkpoint
+        # The digest of the checkpoint's weight files: a policy retrained under the same path describes itself
+        # otherwise, so a resumed collection does not take it for the one that recorded its episodes.
+        self.weights = weights
         self._generator = torch.Generator().manual_seed(seed)
         self._observations: deque = deque(maxlen=self.config.n_obs_steps)
         self._actions: deque = deque()
@@ -60,31 +72,30 @@ class PolicyController:
     def describe(self) -> dict:
         return {"controller": self.name, "config_hash": self.config.config_hash(), "thresholds": {},
                 "checkpoint": self.checkpoint, "config": {"action_steps": self.action_steps,
-                                                          "zeroed": sorted(self.zeroed)}}
+                                                          "zeroed": sorted(self.zeroed), "weights": self.weights}}
 
     def reset(self, obs: dict, info: dict) -> None:
         self._observations.clear()
         self._actions.clear()
-        self._references = {f"observation.images.tactile_{side}_reference": _chw(obs[f"tactile_{side}"])
-                            for side in ("left", "right")}
+        self._references = {f"observation.images.tactile_{finger}_reference": _chw(obs[f"tactile_{finger}"])
+                            for finger in self.config.tactile_fingers}
         if info.get("seed") is not None:  # the same episode seed draws the same diffusion noise
             self._generator.manual_seed(int(info["seed"]))
 
     def _frame(self, obs: dict) -> dict[str, torch.Tensor]:
         frame = {
             "observation.images.wrist": _chw(_as_recorded_jpeg(obs["wrist_rgb"])),
-            "observation.images.tactile_left": _chw(obs["tactile_left"]),
-            "observation.images.tactile_right": _chw(obs["tactile_right"]),
             "observation.wrench": torch.from_numpy(np.asarray(obs["wrench"], dtype=np.float32)),
             "observation.state": torch.from_numpy(np.concatenate([obs["tcp_pos"], obs["target_pos"]])
                                                   .astype(np.float32)),
         }
+        for finger in self.config.tactile_fingers:
+            key = f"observation.images.tactile_{finger}"
+            # Zeroed, the same as the first frame: o(t) - o(0) = 0.
+            frame[key] = self._references[f"{key}_reference"] if "tactile" in self.zeroed else _chw(
+                obs[f"tactile_{finger}"])
         if "force" in self.zeroed:
             frame["observation.wrench"] = torch.zeros(6)
-        if "tactile" in self.zeroed:  # the same as the first frame: o(t) - o(0) = 0
-            for side in ("left", "right"):
-                frame[f"observation.images.tactile_{side}"] = self._references[
-                    f"observation.images.tactile_{side}_reference"]
         return frame
 
     def observation_batch(self) -> dict[str, torch.Tensor]:
@@ -108,30 +119,47 @@ def make_policy_controller(env, argument: str | None) -> PolicyController:
     """Controller factory registered as ``policy``: ``--controller policy:RUN_OR_CHECKPOINT_DIR``, with
     options after a ``?``, joined by ``&``: ``zero=force`` (or ``zero=force,tactile``) runs it with those
     inputs zeroed, ``action_steps=N`` executes N steps of each chunk instead of the config's."""
-    if not argument:
+    spec = ControllerSpec.of("policy", argument)
+    if not spec.argument:
         raise ValueError("give the checkpoint directory: policy:CHECKPOINT_DIR")
-    location, _, query = argument.partition("?")
     zeroed, action_steps = frozenset(), None
-    for option in filter(None, query.split("&")):
-        key, _, value = option.partition("=")
+    for key, value in spec.options:
         inputs = frozenset(v for v in value.split(",") if v)
         if key == "zero" and inputs <= {"force", "tactile"}:
             zeroed = inputs
         elif key == "action_steps" and value.isdigit():
             action_steps = int(value)
         else:
-            raise ValueError(f"unknown option '{option}' (use zero=force, zero=tactile, zero=force,tactile "
+            raise ValueError(f"unknown option '{key}={value}' (use zero=force, zero=tactile, zero=force,tactile "
                              f"or action_steps=N)")
-    path = Path(location)
-    if location not in _LOADED:  # a worker records many episodes with the same policy
+    path = Path(spec.argument)
+    policy, weights = _loaded_policy(path)
+    return PolicyController(policy, checkpoint=str(path), zeroed=zeroed, action_steps=action_steps, weights=weights)
+
+
+def _loaded_policy(path: Path) -> tuple[DiffusionPolicy, str]:
+    """The policy of a run or checkpoint directory and its weights' digest, loaded again only when its files
+    change: a worker records many episodes with one policy, and a study retrains one under the same path."""
+    directory = path / "checkpoint" if (path / "checkpoint").is_dir() else path
+    version = tuple(_file_version(directory / name) for name in (CONFIG_FILE, STATS_FILE, MODEL_FILE, EMA_FILE))
+    loaded = _LOADED.get(str(path))
+    if loaded is None or loaded[0] != version:
         try:
-            _LOADED[location] = load_policy(path / "checkpoint" if (path / "checkpoint").is_dir() else path)
+            loaded = _LOADED[str(path)] = (version, load_policy(directory), weights_digest(directory))
         except CheckpointError as err:
             raise ValueError(str(err)) from None
-    return PolicyController(_LOADED[location], checkpoint=str(path), zeroed=zeroed, action_steps=action_steps)
+    return loaded[1], loaded[2]
 
 
-_LOADED: dict[str, DiffusionPolicy] = {}
+def _file_version(path: Path) -> tuple[int, int, int] | None:
+    try:
+        stat = path.stat()
+    except FileNotFoundError:
+        return None
+    return stat.st_ino, stat.st_size, stat.st_mtime_ns
+
+
+_LOADED: dict[str, tuple[tuple, DiffusionPolicy, str]] = {}
 
 
 class ExpertLabelledController:
@@ -169,11 +197,9 @@ def make_dagger_controller(env, argument: str | None) -> ExpertLabelledControlle
     """Controller factory registered as ``dagger``: ``--controller 'dagger:RUN_DIR?expert=FIELD=VALUE,…'``.
     ``expert=`` takes the scripted controller's overrides (e.g. ``expert=align_actual_tip=true``); the
     other options are the ``policy`` controller's."""
-    if not argument:
+    spec = ControllerSpec.of("dagger", argument)
+    if not spec.argument:
         raise ValueError("give the checkpoint directory: dagger:CHECKPOINT_DIR[?expert=FIELD=VALUE,…]")
-    location, _, query = argument.partition("?")
-    options = [o for o in query.split("&") if o]
-    expert = [o.removeprefix("expert=") for o in options if o.startswith("expert=")]
-    policy = [o for o in options if not o.startswith("expert=")]
-    return ExpertLabelledController(make_policy_controller(env, "?".join([location, "&".join(policy)])),
-                                    make_scripted_controller(env, ",".join(expert)))
+    policy = ControllerSpec("policy", spec.argument, tuple(o for o in spec.options if o[0] != "expert"))
+    return ExpertLabelledController(make_policy_controller(env, policy.factory_argument),
+                                    make_scripted_controller(env, ",".join(spec.values("expert"))))

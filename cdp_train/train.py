@@ -30,6 +30,7 @@ import torch.distributed as dist
 from safetensors.torch import save_file
 
 from cdp_data.dataset import WindowDataset, manifest_digest, read_manifest
+from cdp_data.modalities import CONTACTDP
 from cdp_data.shards import PLUG_IN_HAND, TACTILE, WRIST
 from cdp_train.checkpoint import (
     load_backbone_weights,
@@ -57,7 +58,7 @@ class TrainingError(ValueError):
 class TrainConfig:
     dataset: str
     out: str
-    modalities: tuple[str, ...] = ("vision", "force", "tactile")
+    modalities: tuple[str, ...] = CONTACTDP.modalities
     preset: str = "cpu"
     epochs: int = 10
     batch_size: int = 64

@@ -136,7 +136,7 @@ def test_short_training_run_lowers_the_loss(trained_vf):
     ({"vision", "force", "tactile"}, {}),
     ({"vision", "force", "tactile", "state"}, {}),
     ({"force", "tactile"}, {"tactile_shared": False}),
-    ({"vision", "force"}, {"wrench_window": 5, "image_obs_steps": 1}),
+    ({"vision", "force"}, {"image_obs_steps": 1}),
 ])
 def test_each_modality_set_builds_and_trains_one_step(data, modalities, overrides):
     torch.manual_seed(0)
@@ -304,6 +304,27 @@ def test_clean_action_prediction_learns_the_chunk_and_samples_it_in_two_steps(da
     assert error < 0.15, error  # of the 1 mm scale; the chunk's mean |x| is 0.55 mm
 
 
+def test_padded_action_steps_are_left_out_of_the_loss_and_an_unpadded_batch_loses_as_before(data):
+    cfg = tiny({"vision", "force"})
+    policy = DiffusionPolicy(cfg, stats_of(data)).eval()
+    batch = only(data, cfg)
+    unpadded = torch.zeros(len(batch["action"]), cfg.horizon, dtype=torch.bool)
+    assert fixed_loss(policy, batch | {"action_is_pad": unpadded}) == fixed_loss(policy, batch)
+    pad = unpadded.clone()
+    pad[::2, -6:] = True  # windows running past their episode's last frame
+    pad[1::4, :1] = True  # and one starting before its first
+    torch.manual_seed(123)  # fixed_loss's draw, scored by hand
+    with torch.no_grad():
+        target = policy.normalizer.normalize("action", batch["action"])
+        cond = policy.encode_observations(batch)
+        noise = torch.randn_like(target)
+        t = torch.randint(0, cfg.num_train_timesteps, (target.shape[0],))
+        squared = (policy.unet(policy.noise_scheduler.add_noise(target, noise, t), t, cond) - noise) ** 2
+    expected = squared[~pad].mean().item()
+    assert fixed_loss(policy, batch | {"action_is_pad": pad}) == pytest.approx(expected, rel=1e-6)
+    assert expected != pytest.approx(fixed_loss(policy, batch), rel=1e-3)
+
+
 def _loss_against(policy: DiffusionPolicy, batch, target: torch.Tensor) -> torch.Tensor:
     """compute_loss's draw (same seed) scored against `target`: which quantity the U-Net is asked for."""
     torch.manual_seed(1)
@@ -465,6 +486,15 @@ def test_config_round_trips_json_with_a_stable_hash_and_validates():
         PolicyConfig(modalities={"state"})
     with pytest.raises(PolicyConfigError, match="unknown PolicyConfig fields"):
         PolicyConfig.from_dict({**cfg.to_dict(), "horizon_s": 1.6})
+
+
+def test_wrench_window_is_gone_and_configs_saved_with_its_no_op_value_still_load():
+    cfg = PolicyConfig.preset("cpu")
+    assert "wrench_window" not in cfg.to_dict()
+    assert "observation.wrench_window" not in cfg.input_features()
+    assert PolicyConfig.from_dict({**cfg.to_dict(), "wrench_window": 0}) == cfg  # what older checkpoints hold
+    with pytest.raises(PolicyConfigError, match=r"unknown PolicyConfig fields \['wrench_window'\]"):
+        PolicyConfig.from_dict({**cfg.to_dict(), "wrench_window": 5})
 
 
 # ---- DDIM timestep spacing with 2 steps ----------------------------------------------------------------

@@ -10,7 +10,7 @@ from safetensors.torch import load_file
 
 from cdp_data.mcap_reader import read_episode
 from cdp_train.study.config import load_study
-from cdp_train.study.protocol import DAGGER_POLICIES, IN_DOMAIN, STAGES
+from cdp_train.study.protocol import IN_DOMAIN, STAGES
 from cdp_train.study.runs import final_depth_mm
 from cdp_train.study.stages import Study
 from tests.test_training import TINY
@@ -163,20 +163,6 @@ def _started_study(root: Path, stages: dict):
     return cfg
 
 
-def test_a_dagger_stage_recorded_before_dagger_rounds_runs_again_keeping_its_episodes(tmp_path):
-    one_round = {"rollouts": {"episodes": 3, "successes": 1}, "train": {}, "eval": {"episodes": 6, "successes": 2}}
-    cfg = _started_study(tmp_path / "study", {"eval": {"done": True, "wall_s": 1.0},
-                                              "dagger": {"done": True, "wall_s": 1.0,
-                                                         **{name: one_round for name in DAGGER_POLICIES}}})
-    (tmp_path / "study" / "dagger" / "vision+force" / "rollouts").mkdir(parents=True)
-    lines = []
-    study = Study(cfg, log=lines.append)
-    assert lines == ["[dagger] recorded before DAgger rounds, so it runs again; finished episodes are kept"]
-    assert set(study.state["stages"]) == {"eval"}
-    assert set(json.loads((tmp_path / "study" / "stages.json").read_text())["stages"]) == {"eval"}
-    assert (tmp_path / "study" / "dagger" / "vision+force" / "rollouts").is_dir()
-
-
 def test_a_resumed_study_may_move_its_results_and_change_its_workers_but_no_setting_of_what_it_computes(tmp_path):
     cfg = _started_study(tmp_path / "study", {"demos": {"done": True, "wall_s": 1.0}})
     lines = []
@@ -191,3 +177,17 @@ def test_the_results_stage_refuses_a_study_whose_evaluations_are_not_done(tmp_pa
     with pytest.raises(ValueError, match="the results need the eval, zero_shot, finetune stage"):
         Study(cfg, log=lambda line: None).run(("results",))
     assert not (tmp_path / "study" / "results").exists()
+
+
+def test_a_study_stage_records_under_the_run_lock_and_counts_only_the_episodes_it_planned(tmp_path):
+    from cdp_data.collect import Job, record_episode, run_lock
+    from cdp_data.errors import EpisodeFileError
+
+    study = Study(_started_study(tmp_path / "study", {}), log=lambda line: None)
+    out = tmp_path / "study" / "demos"
+    record_episode(Job("te_mini_umnl_6", 7, "scripted"), out, study.sim)  # another command's episode there
+    with run_lock(out), pytest.raises(EpisodeFileError, match="another cdp-collect is recording into this directory"):
+        study._collect(out, ("te_mini_umnl_6",), 1, 0, "scripted")
+    assert not (out / "te_mini_umnl_6_s000000.mcap").exists()
+    counted = study._collect(out, ("te_mini_umnl_6",), 1, 0, "scripted")
+    assert counted["episodes"] == 1 and (out / "te_mini_umnl_6_s000000.mcap").is_file()

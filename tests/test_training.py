@@ -16,7 +16,7 @@ from cdp_data.segment_cli import main as segment_main
 from cdp_sim.config import SimConfig, TaskConfig
 from cdp_sim.env import InsertionEnv
 from cdp_sim.rollout import run_episode
-from cdp_train.checkpoint import load_policy
+from cdp_train.checkpoint import load_policy, weights_digest
 from cdp_train.cli import main as train_main
 from cdp_train.runner import PolicyController
 from cdp_train.train import BatchEta, TrainConfig, TrainingError, split_episodes, train
@@ -175,7 +175,7 @@ def test_two_gloo_ranks_stay_in_sync(dataset, tmp_path):
     assert summary["ranks"] == 2 and summary["ranks_in_sync"] is True and summary["steps"] == 4
 
 
-def test_runner_plans_a_chunk_every_n_action_steps_and_finishes_an_episode(dataset, tmp_path):
+def test_runner_plans_a_chunk_every_n_action_steps_and_finishes_an_episode(dataset, tmp_path, monkeypatch):
     train(_config(dataset, tmp_path / "run"))
     policy = load_policy(tmp_path / "run" / "checkpoint")
     calls = []
@@ -198,7 +198,7 @@ def test_runner_plans_a_chunk_every_n_action_steps_and_finishes_an_episode(datas
     # Options after "?": re-plan every 3 steps, with the wrench zeroed.
     from cdp_train import runner
 
-    runner._LOADED[str(tmp_path / "run")] = policy
+    monkeypatch.setattr(runner, "load_policy", lambda directory: policy)
     controller = runner.make_policy_controller(env, f"{tmp_path / 'run'}?zero=force&action_steps=3")
     assert (controller.action_steps, controller.zeroed) == (3, frozenset({"force"}))
     calls.clear()
@@ -220,6 +220,25 @@ def test_policy_rollouts_are_recorded_like_demos(dataset, tmp_path):
     assert episode.metadata["controller"] == f"policy:{tmp_path / 'run'}"
     assert len(episode.metadata["controller_config_hash"]) == 16
     assert np.isfinite(episode.series["action"].values).all()
+
+
+def test_a_resumed_collection_refuses_a_policy_retrained_under_the_same_path(dataset, tmp_path):
+    from cdp_data.collect_cli import main as collect_main
+
+    run, out = tmp_path / "run", tmp_path / "rollouts"
+    args = ["--controller", f"policy:{run}", "--episodes", "1", "--connector", "usb_a", "--out", str(out)]
+    train(_config(dataset, run, epochs=1))
+    assert CliRunner().invoke(collect_main, args).exit_code == 0
+    episode = out / "usb_a_s000000.mcap"
+    recorded = read_episode(episode).metadata["controller_config"]["weights"]
+    assert recorded == weights_digest(run / "checkpoint")
+    shutil.rmtree(run)
+    train(_config(dataset, run, epochs=1, seed=1))  # other weights, the same path, in the same process
+    result = CliRunner().invoke(collect_main, args)
+    assert result.exit_code == 2 and result.stdout == ""
+    assert result.stderr == (f"cdp-collect: error: {episode}: controller 'policy:{run}' acts otherwise than when "
+                             f"this episode was recorded (config.weights \"{recorded}\" -> "
+                             f"\"{weights_digest(run / 'checkpoint')}\"); record this run into another --out\n")
 
 
 def test_dagger_rollouts_record_the_experts_labels_while_the_policy_drives(dataset, tmp_path):

@@ -11,6 +11,7 @@ from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
+from cdp_data.controllers import ControllerSpec
 from cdp_sim.config import SimConfig
 from cdp_sim.connectors import load_connector
 from cdp_sim.demonstrator import DemonstratorConfig
@@ -150,7 +151,7 @@ class StudyConfig:
         options = self.expert_options
         if self.demo_perturbation_std_m > 0:
             options = [f"perturbation_std_m={self.demo_perturbation_std_m}", *options]
-        return "scripted:" + ",".join(options) if options else "scripted"
+        return str(ControllerSpec("scripted", ",".join(options)))
 
 
 def shipped_study_names() -> list[str]:

@@ -11,8 +11,9 @@ from concurrent.futures import Executor
 from pathlib import Path
 
 from cdp_data.metrics import GroupMetrics, Sidecar, summarize
-from cdp_data.report import PHASE_RATE_HZ, EpisodeRecord, format_rate, load_episode
+from cdp_data.report import EpisodeRecord, format_rate, load_episode
 from cdp_data.segment import UnsegmentableEpisode, segment_episode
+from cdp_sim.config import POLICY_RATE_HZ
 from cdp_sim.connectors import load_connector
 from cdp_sim.errors import ConfigError
 
@@ -69,7 +70,7 @@ def _read_run_episode(path: Path, label: str) -> tuple[EpisodeRecord, tuple[str,
 
 def _last_phase(episode) -> str:
     try:
-        phases = segment_episode(episode, PHASE_RATE_HZ).phases
+        phases = segment_episode(episode, POLICY_RATE_HZ).phases
     except (UnsegmentableEpisode, KeyError):
         return "approach (no contact)"
     return next((p for p in reversed(phases) if p not in ("success", "failure")), phases[-1])

@@ -25,6 +25,8 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
+from cdp_data.controllers import ControllerSpec
+from cdp_sim.config import POLICY_RATE_HZ
 from cdp_train.study.action_change import action_change_when_zeroed
 from cdp_train.study.config import StudyConfig
 from cdp_train.study.protocol import (
@@ -37,8 +39,8 @@ from cdp_train.study.protocol import (
     OUT_OF_DOMAIN,
     PAPER_ACTION_STEPS,
     POLICIES,
-    SHARD_RATE_HZ,
     STAGES,
+    VISION_DP,
     dagger_seed,
     dagger_work,
 )
@@ -93,12 +95,7 @@ class Study:
         for stage in regrown:
             self.log(f"[{stage}] its rounds changed, so it runs again; finished rounds and episodes are kept")
             self.state.get("stages", {}).pop(stage, None)
-        dagger = self.state.get("stages", {}).get("dagger", {})
-        unrounded = any("rounds" not in dagger[name] for name in DAGGER_POLICIES if name in dagger)
-        if unrounded:  # its one round lies where round 1 does now
-            self.log("[dagger] recorded before DAgger rounds, so it runs again; finished episodes are kept")
-            self.state["stages"].pop("dagger")
-        if stale or regrown or unrounded:
+        if stale or regrown:
             self._save()
 
     # ---------------------------------------------------------------- bookkeeping
@@ -127,18 +124,22 @@ class Study:
         return self.state
 
     # ---------------------------------------------------------------- stages
-    def _collect(self, out: Path, connectors, episodes: int, seed: int, controller: str) -> dict:
-        from cdp_data.collect import RunIndex, pending_jobs, plan_jobs, run_jobs
+    def _collect(self, out: Path, connectors, episodes: int, seed: int, controller: ControllerSpec | str) -> dict:
+        """Record the plan's episodes into ``out`` as cdp-collect does (resuming, under its run lock); the count of
+        them and of their successes, leaving out other episodes the directory holds."""
+        from cdp_data.collect import RunIndex, pending_jobs, plan_jobs, run_jobs, run_lock
 
         out.mkdir(parents=True, exist_ok=True)
-        index = RunIndex(out)
-        todo, _ = pending_jobs(plan_jobs(list(connectors), episodes, seed, controller), out, index, self.sim)
-        start = time.perf_counter()
-        for n, _row in enumerate(run_jobs(todo, out, self.sim, self.cfg.workers, index.add), 1):
-            if n % 10 == 0 or n == len(todo):
-                eta = (time.perf_counter() - start) / n * (len(todo) - n)
-                self.log(f"  {out.relative_to(self.root)}: {n}/{len(todo)} episodes, ETA {eta:.0f} s")
-        rows = list(index.rows.values())
+        jobs = plan_jobs(list(connectors), episodes, seed, str(controller))
+        with run_lock(out):
+            index = RunIndex(out)
+            todo, _ = pending_jobs(jobs, out, index, self.sim)
+            start = time.perf_counter()
+            for n, _row in enumerate(run_jobs(todo, out, self.sim, self.cfg.workers, index.add), 1):
+                if n % 10 == 0 or n == len(todo):
+                    eta = (time.perf_counter() - start) / n * (len(todo) - n)
+                    self.log(f"  {out.relative_to(self.root)}: {n}/{len(todo)} episodes, ETA {eta:.0f} s")
+        rows = [index.rows[job.filename] for job in jobs if job.filename in index.rows]
         return {"episodes": len(rows), "successes": sum(r["success"] for r in rows)}
 
     def stage_demos(self) -> dict:
@@ -149,7 +150,7 @@ class Study:
         from cdp_data.segment_cli import segment_into
         from cdp_data.shards import TACTILE, WRIST, ShardWriter
 
-        summary = segment_into(ShardWriter(dataset, SHARD_RATE_HZ, [WRIST, *TACTILE]), files, check=True)
+        summary = segment_into(ShardWriter(dataset, POLICY_RATE_HZ, [WRIST, *TACTILE]), files, check=True)
         agree = sum(c.agrees for c in summary.checks)
         return {"episodes": summary.added + summary.already, "skipped": summary.skipped,
                 "boundary_agreement": f"{agree}/{len(summary.checks)}"}
@@ -201,11 +202,12 @@ class Study:
             self.log(f"  {run}: no validation split, so no best checkpoint; using the last epoch's")
         return run / "checkpoint"
 
-    def _evaluate(self, run: Path, out: Path, connectors, episodes: int | None = None, options: str = "") -> dict:
+    def _evaluate(self, run: Path, out: Path, connectors, episodes: int | None = None,
+                  options: tuple[tuple[str, str], ...] = ()) -> dict:
         """Closed-loop episodes of a training run's policy on the evaluation seeds (``options``: the policy
-        controller's, e.g. "zero=force")."""
+        controller's, e.g. (("zero", "force"),))."""
         return self._collect(out, connectors, episodes or self.cfg.eval_episodes, EVAL_SEED,
-                             f"policy:{self._weights(run)}" + (f"?{options}" if options else ""))
+                             ControllerSpec("policy", str(self._weights(run)), options))
 
     def stage_eval(self) -> dict:
         return {name: self._evaluate(self.root / "policies" / name, self.root / "eval" / name, IN_DOMAIN)
@@ -213,7 +215,7 @@ class Study:
 
     def stage_zero_shot(self) -> dict:
         return {name: self._evaluate(self.root / "policies" / name, self.root / "zero_shot" / name, OUT_OF_DOMAIN)
-                for name in ("vision", CONTACTDP)}
+                for name in (VISION_DP, CONTACTDP)}
 
     def stage_finetune(self) -> dict:
         connector = self.cfg.finetune_connector
@@ -233,7 +235,7 @@ class Study:
         name, zeroed = ABLATIONS[stage]
         run = self.root / "policies" / name
         evaluated = self._evaluate(run, self.root / "ablation" / f"{name}_zero_{zeroed}", IN_DOMAIN,
-                                   self.cfg.episodes_per_probe, f"zero={zeroed}")
+                                   self.cfg.episodes_per_probe, (("zero", zeroed),))
         return {"eval": evaluated,
                 "action_change": action_change_when_zeroed(self._weights(run), self.root / "dataset", zeroed)}
 
@@ -248,22 +250,21 @@ class Study:
             self.log(f"  the study's policies already execute {PAPER_ACTION_STEPS} steps per chunk: nothing to compare")
             return {}
         return {name: self._evaluate(self.root / "policies" / name, self.root / "replanning" / name, IN_DOMAIN,
-                                     self.cfg.episodes_per_probe, f"action_steps={PAPER_ACTION_STEPS}")
+                                     self.cfg.episodes_per_probe, (("action_steps", str(PAPER_ACTION_STEPS)),))
                 for name in POLICIES}
 
     def stage_dagger(self) -> dict:
         if not self.cfg.dagger_rollouts:
             self.log("  dagger_rollouts is 0: no DAgger round")
             return {}
-        expert = "&".join(f"expert={option}" for option in [*self.cfg.expert_options,
-                                                             *self.cfg.dagger_expert_overrides])
+        expert = tuple(("expert", option) for option in [*self.cfg.expert_options, *self.cfg.dagger_expert_overrides])
         facts = {}
         for name in DAGGER_POLICIES:
             weights, dataset, rounds = self._weights(self.root / "policies" / name), self.root / "dataset", []
             for round_ in range(1, self.cfg.dagger_rounds + 1):
                 work = dagger_work(self.root, name, round_)
                 rollouts = self._collect(work / "rollouts", IN_DOMAIN, self.cfg.dagger_rollouts, dagger_seed(round_),
-                                         f"dagger:{weights}" + (f"?{expert}" if expert else ""))
+                                         ControllerSpec("dagger", str(weights), expert))
                 self._extend_dataset(dataset, sorted((work / "rollouts").glob("*.mcap")), work / "dataset")
                 trained = self._train(f"dagger {name} round {round_}", POLICIES[name], work / "dataset",
                                       work / "policy", self.cfg.dagger_epochs, init=str(weights),

@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from cdp_data import paper_reference
+from cdp_data.modalities import MODALITY_SETS
 from cdp_data.report import (
     METRIC_COLUMNS,
     ReportOptions,
@@ -35,11 +36,10 @@ from cdp_train.study.protocol import (
     EVAL_SEED,
     FINETUNE_SEED,
     IN_DOMAIN,
-    LABELS,
-    METHOD,
     OUT_OF_DOMAIN,
     PAPER_ACTION_STEPS,
     POLICIES,
+    VISION_DP,
     dagger_seed,
     dagger_work,
 )
@@ -47,6 +47,11 @@ from cdp_train.study.runs import EvaluationRuns, success_rate
 
 ZEROED = {"force": "wrench", "tactile": "tactile change"}
 IN_SOCKET_MM = 1.0  # a failed plug deeper than this jammed in the socket; shallower, it stalled on the face
+
+
+def _label(policy: str) -> str:
+    """The paper's short name of a policy: V, V+F, V+F+T."""
+    return MODALITY_SETS[policy].short_label
 
 
 def _paper_rows(connector: str | None, table: str) -> list[paper_reference.PaperRow]:
@@ -58,7 +63,7 @@ def _load_runs(root: Path, cfg: StudyConfig, runs: EvaluationRuns) -> tuple[dict
     run label)), the policies re-planned, and each DAgger policy's evaluated rounds' run labels in order."""
     for name in POLICIES:
         runs.load(f"eval/{name}", root / "eval" / name)
-    for name in ("vision", CONTACTDP):
+    for name in (VISION_DP, CONTACTDP):
         runs.load(f"zero_shot/{name}", root / "zero_shot" / name)
     runs.load("finetune", root / "finetune" / "eval")
     ablations = {}
@@ -87,14 +92,15 @@ def _paper_tables(runs: EvaluationRuns, cfg: StudyConfig) -> list[tuple[str, Tab
     rows = []
     for name, modalities in POLICIES.items():
         for connector in IN_DOMAIN:
-            paper = [r for r in _paper_rows(connector, "I") if r.method == LABELS[name]]
-            marks = ["✓" if m in modalities else "✗" for m in ("vision", "force", "tactile")]
+            paper = [r for r in _paper_rows(connector, "I") if r.method == _label(name)]
+            marks = ["✓" if m in modalities else "✗" for m in POLICIES[CONTACTDP]]
             rows.append([connector, *marks, *metric_cells(runs.group(f"eval/{name}", [connector])),
                          f"{paper[0].success_rate:.3f}" if paper else ""])
     ablation = Table("Table I — the modality ablation per connector",
-                     ["connector", "vision", "force", "tactile", *METRIC_COLUMNS, "paper S"], rows)
+                     ["connector", *POLICIES[CONTACTDP], *METRIC_COLUMNS, "paper S"], rows)
     # Table II (tab:comparison): overall in-domain.
-    rows = [[f"ours: {METHOD[name]}", *metric_cells(runs.group(f"eval/{name}", IN_DOMAIN))] for name in POLICIES]
+    rows = [[f"ours: {MODALITY_SETS[name].method}", *metric_cells(runs.group(f"eval/{name}", IN_DOMAIN))]
+            for name in POLICIES]
     rows += [[f"paper: {row.method}", *paper_cells(row)] for row in _paper_rows(None, "II")]
     overall = Table(f"Table II — overall in-domain performance ({cfg.eval_episodes} episodes per connector)",
                     ["method", *METRIC_COLUMNS], rows)
@@ -103,15 +109,15 @@ def _paper_tables(runs: EvaluationRuns, cfg: StudyConfig) -> list[tuple[str, Tab
     rows = [["ours: 0 demos", *metric_cells(runs.group(f"zero_shot/{CONTACTDP}", [connector]))],
             [f"ours: {cfg.finetune_demos} demos", *metric_cells(runs.group("finetune", [connector]))]]
     rows += [[f"paper: {r.method.split(', ')[1]}", *paper_cells(r)] for r in _paper_rows(connector, "III")]
-    finetune = Table(f"Table III — {connector}: zero-shot and after fine-tuning ContactDP",
+    finetune = Table(f"Table III — {connector}: zero-shot and after fine-tuning {MODALITY_SETS[CONTACTDP].method}",
                      ["demos", *METRIC_COLUMNS], rows)
     # Table IV (tab:success_rates): zero-shot success.
     rows = []
     for connector in OUT_OF_DOMAIN:
         cells = [connector, *(format_rate(runs.group(f"zero_shot/{name}", [connector]))
-                              for name in ("vision", CONTACTDP))]
-        for method in ("Vision-based DP", "ContactDP"):
-            paper = [r for r in _paper_rows(connector, "IV") if r.method == method]
+                              for name in (VISION_DP, CONTACTDP))]
+        for name in (VISION_DP, CONTACTDP):
+            paper = [r for r in _paper_rows(connector, "IV") if r.method == MODALITY_SETS[name].method]
             cells.append(f"{paper[0].success_rate:.3f}" if paper else "")
         rows.append(cells)
     zero_shot = Table("Table IV — zero-shot success on unseen connectors",
@@ -131,23 +137,23 @@ def _probe_tables(runs: EvaluationRuns, cfg: StudyConfig, ablations: dict, repla
             overall, in_contact = 100 * change["relative_change"], 100 * change["relative_change_in_contact"]
             note = (f"Zeroing the {ZEROED[zeroed]} changes the predicted actions by {overall:.1f} % of their mean "
                     f"magnitude ({in_contact:.1f} % in contact phases)")
-        header = ["connector", LABELS[name], f"{LABELS[name]}, {ZEROED[zeroed]} zeroed"]
-        tables.append((stage, Table(f"The {LABELS[name]} policy with its {zeroed} input zeroed", header, rows, note)))
+        header = ["connector", _label(name), f"{_label(name)}, {ZEROED[zeroed]} zeroed"]
+        tables.append((stage, Table(f"The {_label(name)} policy with its {zeroed} input zeroed", header, rows, note)))
     if replanned:
         steps = cfg.action_steps
-        header = ["connector"] + [f"{LABELS[n]}, {k} step{'s' * (k > 1)}" for n in replanned
+        header = ["connector"] + [f"{_label(n)}, {k} step{'s' * (k > 1)}" for n in replanned
                                   for k in (steps, PAPER_ACTION_STEPS)]
         rows = runs.rate_rows([f"{run}/{n}" for n in replanned for run in ("eval", "replanning")], IN_DOMAIN)
         tables.append(("replanning", Table("Success by steps executed per action chunk before re-planning "
                                            f"(the study's {steps}, the paper's {PAPER_ACTION_STEPS})", header, rows)))
     if dagger_rounds:
         header = ["connector"] + [column for n, labels in dagger_rounds.items()
-                                  for column in [LABELS[n], *(f"{LABELS[n]}, DAgger round {r}"
+                                  for column in [_label(n), *(f"{_label(n)}, DAgger round {r}"
                                                               for r in range(1, len(labels) + 1))]]
         rows = runs.rate_rows([label for n, labels in dagger_rounds.items() for label in [f"eval/{n}", *labels]],
                               IN_DOMAIN)
         facts = state_facts.get("dagger", {})
-        successful = "; ".join(f"{LABELS[n]} " + ", ".join(f"{r['rollouts']['successes']}/{r['rollouts']['episodes']}"
+        successful = "; ".join(f"{_label(n)} " + ", ".join(f"{r['rollouts']['successes']}/{r['rollouts']['episodes']}"
                                                           for r in facts[n]["rounds"])
                                for n in dagger_rounds if n in facts)
         note = (f"Each round: {cfg.dagger_rollouts} rollouts per connector of each policy (successful, by round: "
@@ -180,7 +186,7 @@ def _summary(runs: EvaluationRuns, cfg: StudyConfig, ablations: dict, replanned:
     connector = cfg.finetune_connector
     summary = {
         "in_domain": {name: runs.rates(f"eval/{name}", IN_DOMAIN) for name in POLICIES},
-        "zero_shot": {c: {"vision": success_rate(runs.group("zero_shot/vision", [c])),
+        "zero_shot": {c: {VISION_DP: success_rate(runs.group(f"zero_shot/{VISION_DP}", [c])),
                           CONTACTDP: success_rate(runs.group(f"zero_shot/{CONTACTDP}", [c]))} for c in OUT_OF_DOMAIN},
         "finetune": {"connector": connector, "demos": cfg.finetune_demos,
                      "before": success_rate(runs.group(f"zero_shot/{CONTACTDP}", [connector])),
@@ -251,9 +257,9 @@ def _seeds(cfg: StudyConfig) -> dict:
 
 def _plots(runs: EvaluationRuns, out: Path, log: Callable[[str], None]) -> None:
     """cdp-report's comparison of the in-domain runs (success per connector, Fz traces, peaks)."""
-    inputs = [RunInput(LABELS[name], runs.root / "eval" / name) for name in POLICIES]
+    inputs = [RunInput(_label(name), runs.root / "eval" / name) for name in POLICIES]
     left_out = [left for run in inputs for left in find_episodes(run)[1]]
-    records = [replace(r, metrics=replace(r.metrics, run=LABELS[name]))
+    records = [replace(r, metrics=replace(r.metrics, run=_label(name)))
                for name in POLICIES for r in runs.records[f"eval/{name}"]]
     options = ReportOptions(group_by=("connector", "run"), compare=True, paper_reference=True)
     write_report(build_content(inputs, records, left_out, options), out)
