@@ -85,7 +85,7 @@ def _check_manifest(path: Path, manifest: object) -> None:
          f"schema version {manifest['schema_version']}, this contactdp reads {SCHEMA_VERSION}")
     features = manifest["features"]
     vectors = vector_features(PLUG_IN_HAND in features)
-    known = {*IMAGE_SOURCES, *vectors, "timestamp", "phase", "connector"}
+    known = {*IMAGE_SOURCES, *vectors, "timestamp", "phase", "connector", "task_index"}
     need(set(features) <= known, f"unknown features {sorted(set(features) - known)}")
     need(set(vectors) <= set(features), f"features lack {sorted(set(vectors) - set(features))}")
     for name in set(features) & set(IMAGE_SOURCES):

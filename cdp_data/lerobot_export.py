@@ -1,13 +1,22 @@
-"""Export segmented episodes as a LeRobot v3.0 dataset, so LeRobot users can train on our data.
+"""Export segmented episodes as a LeRobot v3.0 dataset, so LeRobot users can train on our data without edits.
 
 Mapping (LeRobot policies read ``observation.state`` and same-size ``observation.images.*``):
 
-- ``observation.state`` (12): TCP position (3), virtual target (3), wrist wrench (6: Fx Fy Fz Tx Ty Tz);
-- ``observation.images.wrist``: the wrist camera, an MP4 per export run;
+- ``observation.state`` (12): TCP position (3), virtual target (3), wrist wrench (6: Fx Fy Fz Tx Ty Tz), named
+  as the env's LeRobot layout names them (``cdp_sim.lerobot_env.STATE_NAMES``);
+- ``observation.images.wrist``: the wrist camera;
 - ``observation.images.tactile_left`` / ``_right``: the GelSight pads, resized to the wrist image's size
   (raw, not first-frame-subtracted: a LeRobot policy would subtract ``frame 0`` itself);
 - ``action`` (3): the (dx, dy, dz) increment to the virtual target, metres;
-- one task per connector ("insert the <connector> plug into its socket").
+- ``phase_index``: the segmented phase, an index into the feature's ``categories`` (``PHASE_NAMES``);
+- one task per connector: its display name in a sentence (``cdp_sim.lerobot_env.task_description``), the
+  connector's name beside it in ``meta/tasks.parquet``.
+
+Images are VP9 MP4 videos (one per camera and export run; PyAV and any FFmpeg decode VP9, and browsers play it), or,
+with ``video=False``, images stored in the data Parquet as a datasets ``Image()`` feature, which LeRobot reads with no
+video decoder at all. ``fps`` is an integer, as LeRobot types it. The episodes table carries each episode's
+statistics (``stats/<feature>/<min|max|mean|std|count|q01…q99>``) and ``meta/stats.json`` is their count-weighted
+aggregate, as LeRobot computes both.
 
 A dataset we wrote carries ``"contactdp"`` in ``meta/info.json`` (its sources and image sizes). An export
 into it adds episodes as new data, video and episode-metadata files (LeRobot v3 reads every file of
@@ -31,11 +40,14 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pandas as pd
+import pyarrow as pa
+import pyarrow.parquet as pq
 
 from cdp_data.errors import DatasetError, IncompatibleEpisode
 from cdp_data.mcap_reader import Episode
-from cdp_data.segment import Segmentation
+from cdp_data.segment import PHASE_NAMES, Segmentation
 from cdp_data.shards import IMAGE_SOURCES, episode_columns, image_shape, shape_mismatch
+from cdp_sim.lerobot_env import STATE_NAMES, task_description
 
 CODEBASE_VERSION = "v3.0"
 MARKER = "contactdp"
@@ -47,8 +59,10 @@ VIDEO_PATH = "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.m
 EPISODES_PATH = "meta/episodes/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
 CHUNKS_SIZE = 1000
 ROBOT_TYPE = "contactdp_sim"
-STATE_NAMES = ["tcp_x", "tcp_y", "tcp_z", "target_x", "target_y", "target_z", "fx", "fy", "fz", "tx", "ty", "tz"]
 DATASET_DIRS = ("data", "videos", "meta")
+VIDEO_CODEC = ("vp09", "vp9")  # OpenCV's fourcc, and the codec's name as FFmpeg (and info.json) call it
+QUANTILES = {"q01": 0.01, "q10": 0.10, "q50": 0.50, "q90": 0.90, "q99": 0.99}  # LeRobot's DEFAULT_QUANTILES
+INDEX_FEATURES = ("timestamp", "frame_index", "episode_index", "index", "task_index")  # LeRobot's DEFAULT_FEATURES
 
 
 def _decode(payload: bytes) -> np.ndarray:
@@ -74,23 +88,12 @@ def _our_info(root: Path) -> dict | None:
     return info
 
 
-def _next_file(episodes: pd.DataFrame, prefix: str) -> tuple[int, int]:
+def _next_file(episodes: list[dict], prefix: str) -> tuple[int, int]:
     """(chunk, file) index of the first file after those that ``episodes`` use under ``prefix``."""
-    if episodes.empty:
+    if not episodes:
         return 0, 0
-    used = episodes[f"{prefix}/chunk_index"] * CHUNKS_SIZE + episodes[f"{prefix}/file_index"]
-    return divmod(int(used.max()) + 1, CHUNKS_SIZE)
-
-
-def _merged_stats(old: dict, new: dict) -> dict:
-    """LeRobot's per-feature min/max/mean/std of two disjoint sets of frames, weighted by their counts."""
-    n_old, n_new = old["count"][0], new["count"][0]
-    n = n_old + n_new
-    mean_old, mean_new = np.asarray(old["mean"]), np.asarray(new["mean"])
-    mean = (n_old * mean_old + n_new * mean_new) / n
-    second = (n_old * (np.asarray(old["std"]) ** 2 + mean_old**2) + n_new * (np.asarray(new["std"]) ** 2 + mean_new**2))
-    return {"min": np.minimum(old["min"], new["min"]).tolist(), "max": np.maximum(old["max"], new["max"]).tolist(),
-            "mean": mean.tolist(), "std": np.sqrt(np.maximum(second / n - mean**2, 0.0)).tolist(), "count": [n]}
+    used = max(e[f"{prefix}/chunk_index"] * CHUNKS_SIZE + e[f"{prefix}/file_index"] for e in episodes)
+    return divmod(int(used) + 1, CHUNKS_SIZE)
 
 
 def _exchange(a: Path, b: Path) -> bool:
@@ -119,11 +122,80 @@ def _link_or_copy(src: Path, dst: Path) -> None:
         shutil.copy2(src, dst)
 
 
+def vector_stats(values: np.ndarray) -> dict:
+    """LeRobot's statistics of a feature over frames (rows): per dimension, and its frame count."""
+    v = np.asarray(values, dtype=np.float64).reshape(len(values), -1)
+    stats = {"min": v.min(0), "max": v.max(0), "mean": v.mean(0), "std": v.std(0)}
+    stats |= {name: np.quantile(v, q, axis=0) for name, q in QUANTILES.items()}
+    return {**{k: s.tolist() for k, s in stats.items()}, "count": [len(v)]}
+
+
+def image_stats(frames_rgb: np.ndarray) -> dict:
+    """LeRobot's statistics of an image feature: per channel over every pixel, in [0, 1], shaped (3, 1, 1);
+    ``count`` is the number of frames. Quantiles are exact on the 8-bit values."""
+    pixels = frames_rgb.reshape(-1, 3)
+    hist = np.stack([np.bincount(pixels[:, c], minlength=256) for c in range(3)]).astype(np.float64)
+    levels = np.arange(256) / 255.0
+    mean = hist @ levels / len(pixels)
+    std = np.sqrt(np.maximum(hist @ levels**2 / len(pixels) - mean**2, 0.0))
+    cdf = np.cumsum(hist, axis=1) / len(pixels)
+    stats = {"min": pixels.min(0) / 255.0, "max": pixels.max(0) / 255.0, "mean": mean, "std": std}
+    stats |= {name: np.argmax(cdf >= q - 1e-12, axis=1) / 255.0 for name, q in QUANTILES.items()}
+    as_chw = lambda a: [[[float(x)]] for x in a]  # noqa: E731
+    return {**{k: as_chw(s) for k, s in stats.items()}, "count": [len(frames_rgb)]}
+
+
+def aggregate_stats(per_episode: list[dict]) -> dict:
+    """A feature's dataset statistics from its episodes': LeRobot's count-weighted aggregate (quantiles too)."""
+    counts = np.array([s["count"][0] for s in per_episode], dtype=np.float64)
+    total = counts.sum()
+    stacked = {k: np.array([s[k] for s in per_episode], dtype=np.float64) for k in per_episode[0] if k != "count"}
+    weights = counts.reshape(-1, *[1] * (stacked["mean"].ndim - 1))
+    mean = (stacked["mean"] * weights).sum(0) / total
+    variance = ((stacked["std"] ** 2 + (stacked["mean"] - mean) ** 2) * weights).sum(0) / total
+    out = {"min": stacked["min"].min(0), "max": stacked["max"].max(0), "mean": mean, "std": np.sqrt(variance)}
+    out |= {k: (stacked[k] * weights).sum(0) / total for k in QUANTILES if k in stacked}
+    return {**{k: v.tolist() for k, v in out.items()}, "count": [int(total)]}
+
+
+def hf_features(features: dict) -> dict:
+    """The datasets ``Features`` (as ``to_dict`` writes them) of a LeRobot feature table's Parquet columns, as
+    LeRobot's ``get_hf_features_from_features`` makes them."""
+    out = {}
+    for name, feature in features.items():
+        if feature["dtype"] == "video":
+            continue
+        if feature["dtype"] == "image":
+            out[name] = {"_type": "Image"}
+        elif feature["shape"] == [1]:
+            out[name] = {"dtype": feature["dtype"], "_type": "Value"}
+        else:
+            out[name] = {"feature": {"dtype": feature["dtype"], "_type": "Value"}, "length": feature["shape"][0],
+                         "_type": "List"}
+    return out
+
+
+def _arrow_type(feature: dict) -> pa.DataType:
+    if feature["dtype"] == "image":
+        return pa.struct([("bytes", pa.binary()), ("path", pa.string())])
+    scalar = pa.from_numpy_dtype(np.dtype(feature["dtype"]))
+    return scalar if feature["shape"] == [1] else pa.list_(scalar, feature["shape"][0])
+
+
+def _png(bgr: np.ndarray) -> bytes:
+    return cv2.imencode(".png", bgr)[1].tobytes()
+
+
 class LeRobotWriter:
-    def __init__(self, root: str | Path, rate_hz: float, image_features: list[str], replace: bool = False):
+    def __init__(self, root: str | Path, rate_hz: float, image_features: list[str], replace: bool = False,
+                 video: bool = True):
         self.root = Path(root)
-        self.fps = rate_hz
+        if rate_hz <= 0 or abs(rate_hz - round(rate_hz)) > 1e-9:
+            raise DatasetError(self.root, f"a LeRobot dataset has a whole number of frames per second, not "
+                                          f"{rate_hz:g}: choose another --rate")
+        self.fps = int(round(rate_hz))
         self.replace = replace
+        self.video = video
         target = self.root.resolve()
         if not target.exists() and (left := sorted(target.parent.glob(f".{target.name}.*.previous"))):
             raise DatasetError(self.root, f"missing, and an interrupted export left the previous dataset in "
@@ -132,7 +204,7 @@ class LeRobotWriter:
         self._base = None if replace else info
         self.image_features = image_features
         self._sources, self._source_shapes, self._tasks = set(), {}, {}
-        self._old_episodes = pd.DataFrame()
+        self._old_episodes: list[dict] = []
         self._first_episode = self._first_frame = 0
         if self._base is not None:
             self._read_base()
@@ -141,25 +213,36 @@ class LeRobotWriter:
         self._total = 0  # frames added by this run
 
     def _read_base(self) -> None:
-        """What an append needs of the dataset it adds to: its layout, sources, image sizes and tasks."""
+        """What an append needs of the dataset it adds to: its layout, sources, image sizes, tasks and the
+        statistics of its episodes."""
         info = self._base
         if MARKER not in info:
             raise DatasetError(self.root / INFO_FILE, "written by an older cdp-segment that did not record its "
                                                       "sources; rebuild it with --replace")
         try:
-            fps = float(info["fps"])
+            fps = info["fps"]
             self._first_episode, self._first_frame = int(info["total_episodes"]), int(info["total_frames"])
-            self.image_features = [k for k, f in info["features"].items() if f["dtype"] == "video"]
+            features = info["features"]
+            self.image_features = [k for k, f in features.items() if f["dtype"] in ("video", "image")]
+            stored_as_video = any(features[k]["dtype"] == "video" for k in self.image_features)
             self._sources = set(info[MARKER]["sources"])
             self._source_shapes = dict(info[MARKER]["source_image_shapes"])
-            self._old_episodes = pd.concat([pd.read_parquet(p)
-                                            for p in sorted(self.root.glob("meta/episodes/*/*.parquet"))])
+            self._old_episodes = [row for p in sorted(self.root.glob("meta/episodes/*/*.parquet"))
+                                  for row in pq.read_table(p).to_pylist()]
             tasks = pd.read_parquet(self.root / TASKS_FILE)
-            self._tasks = dict(zip(tasks.index, tasks["task_index"].astype(int), strict=True))
-        except (OSError, ValueError, KeyError, TypeError) as err:
+            self._tasks = {task: (int(row["task_index"]), str(row.get("connector", "")))
+                           for task, row in tasks.iterrows()}
+        except (OSError, ValueError, KeyError, TypeError, pa.ArrowException) as err:
             raise DatasetError(self.root, f"cannot read the LeRobot dataset to add to ({err})") from None
-        if abs(fps - self.fps) > 1e-9:
-            raise DatasetError(self.root / INFO_FILE, f"dataset rate is {fps:g} Hz, not {self.fps:g} Hz")
+        if fps != self.fps:
+            raise DatasetError(self.root / INFO_FILE, f"dataset rate is {fps!r} frames per second, not {self.fps}")
+        if "phase_index" not in features or not all("stats/action/mean" in e for e in self._old_episodes):
+            raise DatasetError(self.root / INFO_FILE, "written by an older cdp-segment (no phase_index, or no "
+                                                      "statistics per episode); rebuild it with --replace")
+        if self.image_features and stored_as_video != self.video:
+            have, want = ("videos", "images") if stored_as_video else ("images", "videos")
+            raise DatasetError(self.root / INFO_FILE, f"the dataset stores its cameras as {have}, not {want}; "
+                                                      f"add to it as {have}, or rebuild it with --replace")
 
     def has_source(self, source: str) -> bool:
         return source in self._sources
@@ -175,15 +258,17 @@ class LeRobotWriter:
         if mismatch := shape_mismatch(episode, shapes):
             raise IncompatibleEpisode(mismatch)
         columns = episode_columns(episode, seg, self.image_features)
-        n = len(columns["frame_index"])
-        task = f"insert the {seg.facts['connector']} plug into its socket"
-        self._tasks.setdefault(task, len(self._tasks))
+        connector = seg.facts["connector"]
+        spec = episode.metadata.get("connector_spec")
+        task = task_description(spec["display_name"] if isinstance(spec, dict) and "display_name" in spec
+                                else connector)
+        self._tasks.setdefault(task, (len(self._tasks), connector))
         columns["task"] = task
         self._columns.append(columns)
         self._source_shapes = shapes
         self._sources.add(source)
         self._new_sources.append(source)
-        self._total += n
+        self._total += len(columns["frame_index"])
 
     def commit(self) -> None:
         """Build the new dataset beside the old one, then swap it into place."""
@@ -223,93 +308,113 @@ class LeRobotWriter:
                 if self.replace or (rel / name).as_posix() not in rewritten:
                     _link_or_copy(Path(folder) / name, built / rel / name)
 
+    def _size(self) -> tuple[int, int]:
+        """(height, width) of every camera in the dataset: the wrist's, the first camera."""
+        h, w = self._source_shapes[self.image_features[0]][:2]
+        return h, w
+
+    def _frames(self, columns: dict, key: str) -> list[np.ndarray]:
+        """An episode's frames of camera ``key`` (BGR), at the dataset's size."""
+        h, w = self._size()
+        frames = [_decode(b) for b in columns[key]]
+        return [f if f.shape[:2] == (h, w) else cv2.resize(f, (w, h), interpolation=cv2.INTER_AREA) for f in frames]
+
     def _write(self, built: Path) -> None:
         data_chunk, data_file = _next_file(self._old_episodes, "data")
         meta_chunk, meta_file = _next_file(self._old_episodes, "meta/episodes")
-        video_files = {key: _next_file(self._old_episodes, f"videos/{key}") for key in self.image_features}
-        h, w = self._source_shapes[self.image_features[0]][:2]  # the wrist's, the first camera
-        image_stats = {key: self._write_video(built / VIDEO_PATH.format(video_key=key, chunk_index=c, file_index=f),
-                                              key, (w, h)) for key, (c, f) in video_files.items()}
-        frames, episodes, row = [], [], 0
+        video_files = {key: _next_file(self._old_episodes, f"videos/{key}")
+                       for key in self.image_features} if self.video else {}
+        features = self._features()
+        writers = {key: self._video_writer(built / VIDEO_PATH.format(video_key=key, chunk_index=c, file_index=f))
+                   for key, (c, f) in video_files.items()}
+        tables, episodes, row = [], [], 0
         for i, columns in enumerate(self._columns):
             n = len(columns["frame_index"])
             index, first = self._first_episode + i, self._first_frame + row
-            state = np.hstack([columns["observation.state"], columns["observation.wrench"]]).astype(np.float32)
-            frames.append(pd.DataFrame({
-                "observation.state": list(state), "action": list(columns["action"]),
-                "timestamp": columns["timestamp"], "frame_index": columns["frame_index"],
-                "episode_index": np.full(n, index, dtype=np.int64),
-                "index": np.arange(first, first + n, dtype=np.int64),
-                "task_index": np.full(n, self._tasks[columns["task"]], dtype=np.int64)}))
+            frame = {
+                "observation.state": np.hstack([columns["observation.state"], columns["observation.wrench"]]),
+                "action": columns["action"], "timestamp": columns["timestamp"], "frame_index": columns["frame_index"],
+                "episode_index": np.full(n, index), "index": np.arange(first, first + n),
+                "task_index": np.full(n, self._tasks[columns["task"]][0]),
+                "phase_index": np.array([PHASE_NAMES.index(p) for p in columns["phase"]])}
             episode = {"episode_index": index, "tasks": [columns["task"]], "length": n,
                        "data/chunk_index": data_chunk, "data/file_index": data_file,
                        "dataset_from_index": first, "dataset_to_index": first + n,
                        "meta/episodes/chunk_index": meta_chunk, "meta/episodes/file_index": meta_file}
-            for key, (c, f) in video_files.items():
-                episode |= {f"videos/{key}/chunk_index": c, f"videos/{key}/file_index": f,
-                            f"videos/{key}/from_timestamp": row / self.fps,
-                            f"videos/{key}/to_timestamp": (row + n) / self.fps}
-            episodes.append(episode)
+            stats = {name: vector_stats(values) for name, values in frame.items()}
+            for key in self.image_features:
+                images = self._frames(columns, key)
+                stats[key] = image_stats(np.stack(images)[..., ::-1])
+                if self.video:
+                    for image in images:
+                        writers[key].write(image)
+                    c, f = video_files[key]
+                    episode |= {f"videos/{key}/chunk_index": c, f"videos/{key}/file_index": f,
+                                f"videos/{key}/from_timestamp": row / self.fps,
+                                f"videos/{key}/to_timestamp": (row + n) / self.fps}
+                else:  # recorded images of the dataset's size as they are (the wrist's JPEG); others as PNG
+                    as_recorded = tuple(self._source_shapes[key][:2]) == self._size()
+                    frame[key] = [{"bytes": b, "path": None}
+                                  for b in (columns[key] if as_recorded else [_png(im) for im in images])]
+            tables.append(pa.table({name: pa.array(list(values) if features[name]["shape"] != [1] else values,
+                                                    _arrow_type(features[name]))
+                                    for name, values in frame.items()}))
+            episodes.append(episode | {f"stats/{name}/{k}": v for name, s in stats.items() for k, v in s.items()})
             row += n
-        data = pd.concat(frames, ignore_index=True)
-        for path, frame in ((DATA_PATH.format(chunk_index=data_chunk, file_index=data_file), data),
-                            (EPISODES_PATH.format(chunk_index=meta_chunk, file_index=meta_file),
-                             pd.DataFrame(episodes))):
-            (built / path).parent.mkdir(parents=True, exist_ok=True)
-            frame.to_parquet(built / path, index=False)
-        pd.DataFrame({"task_index": list(self._tasks.values())},
+        for writer in writers.values():
+            writer.release()
+        schema = pa.schema([pa.field(name, _arrow_type(features[name])) for name in tables[0].column_names],
+                           metadata={"huggingface": json.dumps({"info": {"features": hf_features(
+                               {name: features[name] for name in tables[0].column_names})}})})
+        data_path = built / DATA_PATH.format(chunk_index=data_chunk, file_index=data_file)
+        data_path.parent.mkdir(parents=True, exist_ok=True)
+        pq.write_table(pa.concat_tables(tables).cast(schema), data_path)
+        episodes_path = built / EPISODES_PATH.format(chunk_index=meta_chunk, file_index=meta_file)
+        episodes_path.parent.mkdir(parents=True, exist_ok=True)
+        pd.DataFrame(episodes).to_parquet(episodes_path, index=False)
+        indices, connectors = zip(*self._tasks.values(), strict=True)
+        pd.DataFrame({"task_index": np.array(indices, dtype=np.int64), "connector": list(connectors)},
                      index=pd.Index(list(self._tasks), name="task")).to_parquet(built / TASKS_FILE)
-        stats = {name: _vector_stats(np.stack(data[name].to_numpy())) for name in ("observation.state", "action")}
-        stats |= image_stats
-        if self._base is not None:
-            old = json.loads((self.root / STATS_FILE).read_text())
-            stats = {name: _merged_stats(old[name], s) for name, s in stats.items()}
+        every = [*self._old_episodes, *episodes]
+        stats = {name: aggregate_stats([{k.rsplit("/", 1)[1]: v for k, v in e.items()
+                                         if k.startswith(f"stats/{name}/")} for e in every])
+                 for name in features if f"stats/{name}/mean" in every[0]}
         (built / STATS_FILE).write_text(json.dumps(stats, indent=4))
-        (built / INFO_FILE).write_text(json.dumps(self._info(h, w), indent=4))
+        (built / INFO_FILE).write_text(json.dumps(self._info(features), indent=4))
 
-    def _write_video(self, path: Path, key: str, size: tuple[int, int]) -> dict:
-        """Write this run's frames of ``key`` as one MP4; returns their LeRobot pixel statistics."""
+    def _video_writer(self, path: Path) -> cv2.VideoWriter:
         path.parent.mkdir(parents=True, exist_ok=True)
-        video = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), self.fps, size)
-        total, total_sq, lo, hi, count = np.zeros(3), np.zeros(3), np.full(3, np.inf), np.full(3, -np.inf), 0
-        for columns in self._columns:
-            frames = [_decode(b) for b in columns[key]]
-            frames = [f if (f.shape[1], f.shape[0]) == size else cv2.resize(f, size, interpolation=cv2.INTER_AREA)
-                      for f in frames]
-            for f in frames:
-                video.write(f)
-            pixels = np.stack(frames)[..., ::-1].reshape(-1, 3) / 255.0
-            total, total_sq = total + pixels.sum(0), total_sq + (pixels**2).sum(0)
-            lo, hi, count = np.minimum(lo, pixels.min(0)), np.maximum(hi, pixels.max(0)), count + len(pixels)
-        video.release()
-        mean = total / count
-        std = np.sqrt(np.maximum(total_sq / count - mean**2, 0))
-        as_chw = lambda a: [[[float(x)]] for x in a]  # noqa: E731
-        return {"min": as_chw(lo), "max": as_chw(hi), "mean": as_chw(mean), "std": as_chw(std), "count": [int(count)]}
+        h, w = self._size()
+        writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*VIDEO_CODEC[0]), self.fps, (w, h))
+        if not writer.isOpened():
+            raise DatasetError(path, f"this OpenCV cannot write {VIDEO_CODEC[1]} video; export the cameras as images "
+                                     "instead (cdp-segment --format lerobot --lerobot-images)")
+        return writer
 
-    def _info(self, h: int, w: int) -> dict:
-        video_info = {"video.height": h, "video.width": w, "video.codec": "mp4v", "video.pix_fmt": "yuv420p",
+    def _features(self) -> dict:
+        h, w = self._size() if self.image_features else (0, 0)
+        video_info = {"video.height": h, "video.width": w, "video.codec": VIDEO_CODEC[1], "video.pix_fmt": "yuv420p",
                       "video.is_depth_map": False, "video.fps": self.fps, "video.channels": 3, "has_audio": False}
-        features = {key: {"dtype": "video", "shape": [h, w, 3], "names": ["height", "width", "channels"],
-                          "info": video_info} for key in self.image_features}
-        features |= {
-            "observation.state": {"dtype": "float32", "shape": [12], "names": STATE_NAMES},
+        camera = {"dtype": "video", "shape": [h, w, 3], "names": ["height", "width", "channels"],
+                  "info": video_info} if self.video else {"dtype": "image", "shape": [h, w, 3],
+                                                          "names": ["height", "width", "channels"]}
+        return {
+            **{key: camera for key in self.image_features},
+            "observation.state": {"dtype": "float32", "shape": [len(STATE_NAMES)], "names": list(STATE_NAMES)},
             "action": {"dtype": "float32", "shape": [3], "names": ["dx", "dy", "dz"]},
-            **{name: {"dtype": dtype, "shape": [1], "names": None} for name, dtype in (
-                ("timestamp", "float32"), ("frame_index", "int64"), ("episode_index", "int64"),
-                ("index", "int64"), ("task_index", "int64"))}}
+            **{name: {"dtype": "float32" if name == "timestamp" else "int64", "shape": [1], "names": None}
+               for name in INDEX_FEATURES},
+            "phase_index": {"dtype": "int64", "shape": [1], "names": None, "categories": list(PHASE_NAMES)},
+        }
+
+    def _info(self, features: dict) -> dict:
         total_episodes = self._first_episode + len(self._columns)
         sources = [*(self._base[MARKER]["sources"] if self._base else []), *self._new_sources]
         return {"codebase_version": CODEBASE_VERSION, "robot_type": ROBOT_TYPE,
                 "total_episodes": total_episodes, "total_frames": self._first_frame + self._total,
                 "total_tasks": len(self._tasks), "chunks_size": CHUNKS_SIZE,
-                "data_files_size_in_mb": 100, "video_files_size_in_mb": 500, "fps": self.fps,
-                "splits": {"train": f"0:{total_episodes}"}, "data_path": DATA_PATH, "video_path": VIDEO_PATH,
+                "data_files_size_in_mb": 100, "video_files_size_in_mb": 200, "fps": self.fps,
+                "splits": {"train": f"0:{total_episodes}"}, "data_path": DATA_PATH,
+                "video_path": VIDEO_PATH if self.video and self.image_features else None,
                 "features": features,
                 MARKER: {"writer": "cdp-segment", "sources": sources, "source_image_shapes": self._source_shapes}}
-
-
-def _vector_stats(v: np.ndarray) -> dict:
-    v = v.astype(np.float64)
-    return {"min": v.min(0).tolist(), "max": v.max(0).tolist(), "mean": v.mean(0).tolist(),
-            "std": v.std(0).tolist(), "count": [len(v)]}

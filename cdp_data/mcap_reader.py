@@ -36,7 +36,7 @@ from PIL import Image
 from cdp_data.bags import bag_part_problem, is_bag, read_bag
 from cdp_data.errors import EpisodeFileError
 from cdp_data.mcap_writer import EPISODE_METADATA
-from cdp_data.topics import CONTRACT, DEFAULT_TOPIC_MAP, STREAMS, TopicMap
+from cdp_data.topics import CONTRACT, DEFAULT_TOPIC_MAP, STREAMS, VIEWER_STREAMS, TopicMap
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 RAW_ENCODINGS = {"rgb8": 3, "bgr8": 3, "mono8": 1, "32FC1": 1}
@@ -155,7 +155,8 @@ def read_episode(path: str | Path, topic_map: TopicMap = DEFAULT_TOPIC_MAP,
     path = Path(path)
     required = tuple(k for k, s in CONTRACT.items() if s.required) if required is None else required
     raw = _read_bag(path) if is_bag(path) else _read_records(path)
-    episode = Episode(path=path, metadata=raw.metadata, recovery=raw.recovery, cut_short=raw.cut_short)
+    metadata = raw.metadata or _metadata_message(path, raw)
+    episode = Episode(path=path, metadata=metadata, recovery=raw.recovery, cut_short=raw.cut_short)
     streams = _stream_channels(path, raw, topic_map)
     for key in required:
         if key not in streams:
@@ -182,6 +183,25 @@ def read_episode(path: str | Path, topic_map: TopicMap = DEFAULT_TOPIC_MAP,
             raise EpisodeFileError(path, f"messages on {topic} lack the fields of {STREAMS[key].types[0]} "
                                          f"({err})") from None
     return episode
+
+
+def _metadata_message(path: Path, raw: _RawEpisode) -> dict:
+    """The episode facts from the ``/episode/metadata`` message, for a file that lost its metadata record (as a
+    conversion to a rosbag2 folder does); empty when it has neither."""
+    topic = VIEWER_STREAMS["episode_metadata"].topic
+    channels = {c.id: c for c in raw.channels.values() if c.topic == topic and c.schema_id in raw.schemas
+                and raw.schemas[c.schema_id].name == "std_msgs/msg/String"}
+    last = next((m for m in reversed(raw.messages) if m.channel_id in channels), None)
+    if last is None:
+        return {}
+    channel = channels[last.channel_id]
+    try:
+        facts = json.loads(_decoder(path, DecoderFactory(), raw.schemas[channel.schema_id], channel)(last.data).data)
+    except (ValueError, AttributeError) as err:
+        raise EpisodeFileError(path, f"unreadable episode facts on {topic} ({err})") from None
+    if not isinstance(facts, dict):
+        raise EpisodeFileError(path, f"unreadable episode facts on {topic} (not a JSON object)")
+    return {k: _json_or_str(v) if isinstance(v, str) else v for k, v in facts.items()}
 
 
 def _stream_channels(path: Path, raw: _RawEpisode, topic_map: TopicMap) -> dict[str, Channel]:

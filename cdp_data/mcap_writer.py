@@ -16,7 +16,7 @@ from pathlib import Path
 from mcap.writer import CompressionType, Writer
 
 from cdp_data import ros2
-from cdp_data.topics import CONTRACT, DEFAULT_TOPIC_MAP
+from cdp_data.topics import WRITTEN_STREAMS
 
 PARTIAL_SUFFIX = ".partial"
 EPISODE_METADATA = "contactdp.episode"
@@ -25,6 +25,11 @@ FORMAT_VERSION = "1"
 
 def partial_path(path: Path) -> Path:
     return path.with_name(path.name + PARTIAL_SUFFIX)
+
+
+def metadata_strings(values: dict) -> dict[str, str]:
+    """A metadata record's values as MCAP holds them: strings as they are, anything else as JSON."""
+    return {k: v if isinstance(v, str) else json.dumps(v) for k, v in values.items()}
 
 
 class EpisodeWriter:
@@ -48,15 +53,16 @@ class EpisodeWriter:
                 self._schemas[msgtype] = self._writer.register_schema(
                     msgtype, "ros2msg", ros2.schema_text(msgtype).encode())
             self._channels[key] = self._writer.register_channel(
-                DEFAULT_TOPIC_MAP.topic(key), "cdr", self._schemas[msgtype],
+                WRITTEN_STREAMS[key].topic, "cdr", self._schemas[msgtype],
                 metadata={"offered_qos_profiles": ros2.OFFERED_QOS_PROFILES})
         return self._channels[key]
 
     def write(self, key: str, message, stamp_ns: int) -> None:
-        """Write a contract stream's message; log and publish time are its stamp (sim time)."""
+        """Write a stream's message (``cdp_data.topics.WRITTEN_STREAMS``); log and publish time are its stamp (sim
+        time)."""
         msgtype = message.__msgtype__
-        if msgtype not in CONTRACT[key].types:
-            raise ValueError(f"stream '{key}' takes {CONTRACT[key].types}, not {msgtype}")
+        if msgtype not in WRITTEN_STREAMS[key].types:
+            raise ValueError(f"stream '{key}' takes {WRITTEN_STREAMS[key].types}, not {msgtype}")
         self._writer.add_message(self._channel(key, msgtype), log_time=stamp_ns, publish_time=stamp_ns,
                                  data=ros2.serialize(message), sequence=self.message_count)
         self.message_count += 1
@@ -71,8 +77,8 @@ class EpisodeWriter:
         os.fsync(self._file.fileno())
 
     def add_metadata(self, name: str, values: dict) -> None:
-        """MCAP metadata holds strings: non-string values are stored as JSON."""
-        self._writer.add_metadata(name, {k: v if isinstance(v, str) else json.dumps(v) for k, v in values.items()})
+        """MCAP metadata holds strings: non-string values are stored as JSON (``metadata_strings``)."""
+        self._writer.add_metadata(name, metadata_strings(values))
 
     def finish(self) -> Path:
         """Write the summary, then move the file to its final name."""

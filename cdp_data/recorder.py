@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import cv2
@@ -9,9 +10,10 @@ import numpy as np
 
 import cdp_data
 from cdp_data import ros2
-from cdp_data.mcap_writer import EPISODE_METADATA, FORMAT_VERSION, EpisodeWriter
+from cdp_data.mcap_writer import EPISODE_METADATA, FORMAT_VERSION, EpisodeWriter, metadata_strings
 from cdp_sim.connectors import ConnectorSpec
 from cdp_sim.rollout import EpisodeResult, Transition
+from cdp_sim.sensors import TACTILE_FINGERS
 from cdp_sim.tomlconfig import dataclass_to_dict, table_digest
 
 JPEG_QUALITY = 90
@@ -19,6 +21,13 @@ JPEG_QUALITY = 90
 
 def stamp_ns(time_s: float) -> int:
     return ros2.STAMP_BASE_NS + int(round(time_s * 1e9))
+
+
+def optical_quat_wxyz(camera_quat_wxyz) -> list[float]:
+    """A MuJoCo camera's rotation (looking along -z, y up) as ROS's optical frame (z forward, y down): turned
+    half a turn about its x axis."""
+    w, x, y, z = (float(v) for v in camera_quat_wxyz)
+    return [-x, w, z, -y]
 
 
 def encode_rgb(image: np.ndarray, fmt: str) -> bytes:
@@ -46,12 +55,15 @@ class EpisodeRecorder:
         self.thresholds = thresholds or {}
         self.controller_config = controller_config or {}
         self._reset_info: dict = {}
+        self._last_stamp_ns = 0
 
     def on_reset(self, obs: dict, info: dict) -> None:
         self._reset_info = info
         t = stamp_ns(info["time_s"])
+        self._write_fixed_frames(info, t)
         self._write_observation(obs, t)
         self._write_ground_truth(info, t)
+        self._write_moving_frames(obs, info, t)
         self.writer.write("wrench", ros2.wrench_stamped(t, "ft_sensor", obs["wrench"]), t)
         self.writer.write("tcp_pose", ros2.pose_stamped(t, "world", obs["tcp_pos"]), t)
 
@@ -69,16 +81,44 @@ class EpisodeRecorder:
         observed = stamp_ns(info["time_s"])
         self._write_observation(step.next_obs, observed)
         self._write_ground_truth(info, observed)
+        self._write_moving_frames(step.next_obs, info, observed)
 
     def _write_observation(self, obs: dict, t: int) -> None:
         w = self.writer
         wrist = encode_rgb(obs["wrist_rgb"], "jpeg")
         w.write("wrist_image", ros2.compressed_image(t, "wrist_camera", "jpeg", wrist), t)
-        for side in ("left", "right"):
+        for side in TACTILE_FINGERS:
             w.write(f"tactile_{side}_image", ros2.compressed_image(
                 t, f"tactile_{side}", "png", encode_rgb(obs[f"tactile_{side}"], "png")), t)
             w.write(f"tactile_{side}_depth", ros2.float_image(t, f"tactile_{side}", obs[f"tactile_{side}_depth"]), t)
         w.write("target_pose", ros2.pose_stamped(t, "world", obs["target_pos"]), t)
+        camera = self._reset_info.get("sensor_frames", {}).get("wrist_camera")
+        if camera is not None:
+            height, width = obs["wrist_rgb"].shape[:2]
+            w.write("wrist_camera_info", ros2.camera_info(t, "wrist_camera", width, height, camera["fovy_deg"]), t)
+        self._last_stamp_ns = t
+
+    def _write_fixed_frames(self, info: dict, t: int) -> None:
+        """The frames that do not move (``cdp_data.topics.FRAMES``), from the simulator's socket and sensor poses."""
+        sensors = info.get("sensor_frames")
+        if sensors is None:
+            return
+        fixed = [ros2.transform_stamped(t, "world", "socket", [*info["privileged"]["socket_xy_m"], 0.0])]
+        for frame, key in (("ft_sensor", "ft"), ("tactile_left", "pad_left"), ("tactile_right", "pad_right")):
+            pose = sensors[key]
+            fixed.append(ros2.transform_stamped(t, "gripper", frame, pose["position_m"], pose["quat_wxyz"]))
+        camera = sensors["wrist_camera"]
+        fixed.append(ros2.transform_stamped(t, "gripper", "wrist_camera", camera["position_m"],
+                                            optical_quat_wxyz(camera["quat_wxyz"])))
+        self.writer.write("tf_static", ros2.tf_message(fixed), t)
+
+    def _write_moving_frames(self, obs: dict, info: dict, t: int) -> None:
+        moving = [ros2.transform_stamped(t, "world", "gripper", obs["tcp_pos"])]
+        truth = info.get("privileged", {})
+        if "plug_in_gripper_m" in truth:
+            moving.append(ros2.transform_stamped(t, "gripper", "plug", truth["plug_in_gripper_m"],
+                                                 truth["plug_in_gripper_quat_wxyz"]))
+        self.writer.write("tf", ros2.tf_message(moving), t)
 
     def _write_ground_truth(self, info: dict, t: int) -> None:
         """The simulator's privileged truth that training may use as a target (never a policy input)."""
@@ -94,7 +134,7 @@ class EpisodeRecorder:
         if connector is not None:
             table = dataclass_to_dict(connector)
             spec = {"connector_spec": table, "connector_digest": table_digest(table)}
-        self.writer.add_metadata(EPISODE_METADATA, {
+        facts = {
             "format_version": FORMAT_VERSION,
             "package_version": cdp_data.__version__,
             "connector": result.connector,
@@ -113,5 +153,10 @@ class EpisodeRecorder:
             "sim_config": sim_table,
             "sim_config_hash": table_digest(sim_table),
             **spec,
-        })
+        }
+        # Also as messages at the episode's end, which survive conversion to a rosbag2 folder (metadata does not).
+        end = self._last_stamp_ns
+        self.writer.write("outcome", ros2.string(facts["outcome"]), end)
+        self.writer.write("episode_metadata", ros2.string(json.dumps(metadata_strings(facts))), end)
+        self.writer.add_metadata(EPISODE_METADATA, facts)
         return self.writer.finish()

@@ -16,6 +16,7 @@ import io
 import json
 import math
 import re
+import shlex
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -189,16 +190,26 @@ class Table:
     header: list[str]
     rows: list[list[str]]
     note: str = ""
+    links: dict[int, list[str]] = field(default_factory=dict)  # column -> each row's link target ("" for none)
+
+    def _href(self, row: int, column: int) -> str:
+        return self.links[column][row] if column in self.links else ""
 
     def to_markdown(self) -> str:
         lines = [f"### {self.title}", "", "| " + " | ".join(self.header) + " |",
                  "|" + "|".join("---" for _ in self.header) + "|"]
-        lines += ["| " + " | ".join(c.replace("|", "\\|") for c in row) + " |" for row in self.rows]
+        for i, row in enumerate(self.rows):
+            cells = [c.replace("|", "\\|") for c in row]
+            cells = [f"[{c}]({href})" if (href := self._href(i, j)) else c for j, c in enumerate(cells)]
+            lines.append("| " + " | ".join(cells) + " |")
         return "\n".join(lines + ([""] + [self.note] if self.note else []) + [""])
 
     def to_html(self) -> str:
         head = "".join(f"<th>{html.escape(h)}</th>" for h in self.header)
-        body = "".join("<tr>" + "".join(f"<td>{html.escape(c)}</td>" for c in row) + "</tr>" for row in self.rows)
+        cell = lambda i, j, c: (f"<td><a href='{html.escape(href)}'>{html.escape(c)}</a></td>"  # noqa: E731
+                                if (href := self._href(i, j)) else f"<td>{html.escape(c)}</td>")
+        body = "".join("<tr>" + "".join(cell(i, j, c) for j, c in enumerate(row)) + "</tr>"
+                       for i, row in enumerate(self.rows))
         note = f"<p class='note'>{html.escape(self.note)}</p>" if self.note else ""
         return f"<h3>{html.escape(self.title)}</h3><table><tr>{head}</tr>{body}</table>{note}"
 
@@ -309,14 +320,21 @@ def comparison_tables(groups: Sequence[GroupMetrics], runs: Sequence[RunInput], 
 
 
 def episode_table(records: Sequence[EpisodeRecord], out: Path) -> Table:
-    rows = []
+    """One row per episode; with ``--rrd``, a link to its recording and the command that opens it."""
+    rows, rrds = [], []
     for r in records:
         m = r.metrics
-        rrd = str(r.rrd.relative_to(out)) if r.rrd else ""
+        rrd = r.rrd.relative_to(out).as_posix() if r.rrd else ""
+        rrds.append(rrd)
         rows.append([m.run, Path(m.file).name, m.connector, m.controller, m.outcome, m.termination_reason,
-                     f"{m.completion_time_s:.3f}", f"{m.mean_fz_n:.3f}", f"{m.peak_fz_n:.3f}", m.outcome_source, rrd])
-    return Table("Episodes", ["run", "file", "connector", "controller", "outcome", "termination", "T [s]",
-                              "F̄z [N]", "Fz^max [N]", "outcome from", "rerun"], rows)
+                     f"{m.completion_time_s:.3f}", f"{m.mean_fz_n:.3f}", f"{m.peak_fz_n:.3f}", m.outcome_source,
+                     Path(rrd).name, f"rerun {shlex.quote(rrd)}" if rrd else ""])
+    header = ["run", "file", "connector", "controller", "outcome", "termination", "T [s]", "F̄z [N]", "Fz^max [N]",
+              "outcome from", "rerun", "open with"]
+    note = ("Each recording opens in the Rerun viewer with the command beside it, run in the report's directory "
+            "(or with cdp-report --view FILE.rrd): the 3-D replay beside the images, forces and phases."
+            if any(rrds) else "")
+    return Table("Episodes", header, rows, note, links={header.index("rerun"): rrds})
 
 
 def _group_csv_row(g: GroupMetrics, by: Sequence[str], key: Sequence[str] | None = None) -> dict:
@@ -340,6 +358,41 @@ def write_csv(path: Path, rows: Sequence[dict]) -> Path:
 # ----------------------------------------------------------------------------- plots
 
 
+WILSON_Z = 1.96  # the success-rate whiskers: a 95 % Wilson score interval
+_LABEL_CHARS = 24  # a tick label's line, before it wraps
+
+
+def wilson_interval(successes: int, n: int, z: float = WILSON_Z) -> tuple[float, float]:
+    """The Wilson score interval of a success rate (sound at 0/n and n/n, unlike the normal approximation)."""
+    if n == 0:
+        return 0.0, 1.0
+    p = successes / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+def wrapped(label: str, width: int = _LABEL_CHARS) -> str:
+    """A long label on lines of about ``width`` characters, broken after ``/``, ``_``, ``:`` or a space."""
+    lines, line = [], ""
+    for token in re.findall(r"[^/_: ]+[/_: ]*|[/_: ]+", label):
+        if line and len(line) + len(token.rstrip()) > width:
+            lines.append(line.rstrip())
+            line = ""
+        line += token
+    return "\n".join([*lines, line.rstrip()])
+
+
+def _figure(width_in: float, height_in: float) -> Figure:
+    # Constrained layout keeps tick labels and legends placed "outside" inside the canvas, beside the axes.
+    return Figure(figsize=(width_in, height_in), dpi=110, layout="constrained")
+
+
+def _save(fig: Figure, path: Path) -> Path:
+    fig.savefig(path, bbox_inches="tight", pad_inches=0.1)  # nothing drawn past the canvas is cut off
+    return path
+
+
 def _phase_color(phase: str, known: dict[str, str]) -> str:
     if phase not in known:
         known[phase] = _OTHER_COLORS[(len(known) - len(PHASE_COLORS)) % len(_OTHER_COLORS)]
@@ -347,8 +400,8 @@ def _phase_color(phase: str, known: dict[str, str]) -> str:
 
 
 def plot_fz_traces(records: Sequence[EpisodeRecord], title: str, path: Path) -> Path:
-    """Fz over time of each episode, coloured by phase; failed episodes dashed."""
-    fig = Figure(figsize=(9, 4), dpi=110)
+    """Fz over time of each episode, coloured by phase; failed episodes dashed; the legend beside the axes."""
+    fig = _figure(10, 4)
     ax = fig.add_subplot()
     colors = dict(PHASE_COLORS)
     segments: dict[tuple[str, bool], list[np.ndarray]] = {}
@@ -368,27 +421,26 @@ def plot_fz_traces(records: Sequence[EpisodeRecord], title: str, path: Path) -> 
     ax.autoscale()
     ax.set_xlabel("time since episode start [s]")
     ax.set_ylabel("Fz [N]  (+ = plug pushed up)")
-    ax.set_title(f"{title} — {len(records)} episodes")
+    ax.set_title(f"{wrapped(title, 70)} — {len(records)} episodes")
     shown = dict.fromkeys(p for p, _ in segments)
     handles = [Line2D([], [], color="#7f7f7f" if p == UNLABELLED else colors[p], label=p) for p in shown]
     if any(not s for _, s in segments):
         handles.append(Line2D([], [], color="black", linestyle="dashed", label="failed episode"))
     if handles:
-        ax.legend(handles=handles, loc="upper left", fontsize=8)
+        fig.legend(handles=handles, loc="outside right upper", fontsize=8, title="phase", title_fontsize=8)
     ax.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path)
-    return path
+    return _save(fig, path)
 
 
 def plot_success_rates(groups: Sequence[GroupMetrics], path: Path, paper: Sequence[PaperRow] = ()) -> Path:
-    """Grouped bars: the first key (connector) on x, one bar per rest of the key; paper rows hatched."""
+    """Grouped bars: the first key (connector) on x, one bar per rest of the key, each with its 95 % Wilson
+    interval and k/n; paper rows hatched (their episode counts are not per bar); the legend under the axes."""
     xs = list(dict.fromkeys(g.key[0] for g in groups))
     series = list(dict.fromkeys(" / ".join(g.key[1:]) or "all" for g in groups))
     methods = list(dict.fromkeys(r.label for r in paper if r.connector in xs))
     n = len(series) + len(methods)
     width = 0.8 / max(n, 1)
-    fig = Figure(figsize=(max(6.0, 1.2 * len(xs) * max(n, 1) * 0.6 + 2), 4), dpi=110)
+    fig = _figure(max(6.0, 0.55 * len(xs) * max(n, 1) + 2), 4.5)
     ax = fig.add_subplot()
     cmap = [f"C{i % 10}" for i in range(n)]
     for j, name in enumerate(series):
@@ -396,31 +448,33 @@ def plot_success_rates(groups: Sequence[GroupMetrics], path: Path, paper: Sequen
             if (" / ".join(g.key[1:]) or "all") != name or not g.judged:
                 continue
             x = xs.index(g.key[0]) - 0.4 + width * (j + 0.5)
+            low, high = wilson_interval(g.successes, g.judged)
             ax.bar(x, g.success_rate, width, color=cmap[j])
-            ax.text(x, g.success_rate + 0.01, f"{g.successes}/{g.judged}", ha="center", va="bottom", fontsize=7)
+            ax.errorbar(x, g.success_rate, yerr=[[g.success_rate - low], [high - g.success_rate]], fmt="none",
+                        ecolor="black", elinewidth=0.8, capsize=2)
+            ax.text(x, high + 0.01, f"{g.successes}/{g.judged}", ha="center", va="bottom", fontsize=7)
     for k, label in enumerate(methods):
         for r in paper:
             if r.label == label and r.connector in xs:
                 x = xs.index(r.connector) - 0.4 + width * (len(series) + k + 0.5)
                 ax.bar(x, r.success_rate, width, color="white", edgecolor=cmap[len(series) + k], hatch="//")
-    ax.set_xticks(range(len(xs)), xs, rotation=15, ha="right", fontsize=8)
+    ax.set_xticks(range(len(xs)), [wrapped(x) for x in xs], fontsize=8)
     ax.set_ylim(0, 1.12)
     ax.set_ylabel("success rate S")
+    ax.set_title("success rate; whiskers: 95 % Wilson interval", fontsize=10)
     handles = [Patch(color=cmap[j], label=s) for j, s in enumerate(series)]
     handles += [Patch(facecolor="white", edgecolor=cmap[len(series) + k], hatch="//", label=m)
                 for k, m in enumerate(methods)]
-    ax.legend(handles=handles, fontsize=7, loc="upper left", bbox_to_anchor=(1.0, 1.0))
+    fig.legend(handles=handles, fontsize=7, loc="outside lower center", ncols=min(len(handles), 2))
     ax.grid(axis="y", alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path)
-    return path
+    return _save(fig, path)
 
 
 def plot_peak_distribution(records: Sequence[EpisodeRecord], by: Sequence[str], path: Path, seed: int) -> Path:
     """Fz^max per episode, a box per group with the episodes as points (o success, x failure, ▪ unknown)."""
     keys = sorted({r.metrics.key(by) for r in records})
     rng = np.random.default_rng(seed)
-    fig = Figure(figsize=(max(6.0, 0.9 * len(keys) + 2), 4.5), dpi=110)
+    fig = _figure(max(6.0, 1.6 * len(keys) + 1.5), 5)
     ax = fig.add_subplot()
     data = [[r.metrics.peak_fz_n for r in records if r.metrics.key(by) == k] for k in keys]
     ax.boxplot(data, positions=range(len(keys)), widths=0.5, showfliers=False)
@@ -430,16 +484,14 @@ def plot_peak_distribution(records: Sequence[EpisodeRecord], by: Sequence[str], 
         for m, dx in zip(members, jitter, strict=True):
             marker, color = _OUTCOME_MARKERS[m.outcome]
             ax.plot(i + dx, m.peak_fz_n, marker, color=color, ms=4, alpha=0.7)
-    ax.set_xticks(range(len(keys)), [" / ".join(k) for k in keys], rotation=20, ha="right", fontsize=8)
+    ax.set_xticks(range(len(keys)), [wrapped(" / ".join(k)) for k in keys], fontsize=8)
     ax.set_ylabel("Fz^max [N]")
     ax.set_title("peak vertical force per episode")
     shown = dict.fromkeys(r.metrics.outcome for r in records)
-    ax.legend(handles=[Line2D([], [], marker=_OUTCOME_MARKERS[o][0], ls="", color=_OUTCOME_MARKERS[o][1], label=o)
-                       for o in OUTCOMES if o in shown], fontsize=8)
+    fig.legend(handles=[Line2D([], [], marker=_OUTCOME_MARKERS[o][0], ls="", color=_OUTCOME_MARKERS[o][1], label=o)
+                        for o in OUTCOMES if o in shown], fontsize=8, loc="outside lower center", ncols=3)
     ax.grid(axis="y", alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path)
-    return path
+    return _save(fig, path)
 
 
 def _slug(key: Sequence[str]) -> str:

@@ -16,8 +16,14 @@ entity                    what
 ``wrench/torque/{x,y,z}`` torque time series, N·m
 ``world/tcp``             measured TCP position (points), and ``world/tcp_path`` (static line strip)
 ``world/target``          virtual target of the hybrid controller, and ``world/target_path``
+``world/<frame>/…``       the file's frame tree (``/tf_static``, ``/tf``; ``cdp_data.topics.FRAMES``) as
+                          transforms with axes, ``world/gripper`` from ``tcp_pose`` where no ``/tf`` gives it;
+                          the socket's cavity and the plug as boxes (from the connector spec in the metadata)
+``camera``                the wrist camera's pose in the world at each image, and at ``camera/wrist`` its
+                          pinhole (``/wrist_camera/camera_info``), so the 3-D view shows the image in place
 ``action/{dx,dy,dz}``     commanded increments, m (scalars)
-``phase``                 the phase as state changes (a lane on the timeline), when labelled
+``phase``                 the phase as state changes (a lane on the timeline); an episode that never touched
+                          the socket is in approach throughout, then its outcome
 ``events``                text log: phase changes and the outcome
 ``outcome``               static text: outcome, termination reason, the episode's metrics
 ========================  =====================================================
@@ -30,16 +36,21 @@ import os
 import shutil
 import subprocess
 import sys
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
+from mcap.reader import make_reader
+from mcap_ros2.decoder import DecoderFactory
 
+from cdp_data.bags import is_bag, read_bag
 from cdp_data.mcap_reader import Episode, ImageSeries
 from cdp_data.metrics import EpisodeMetrics
 from cdp_data.robot import DEFAULT_SETTINGS, RobotSettings
 from cdp_data.segment import UnsegmentableEpisode
+from cdp_data.topics import VIEWER_STREAMS
 from cdp_sim.config import POLICY_RATE_HZ
 
 TIMELINE = "sensor_time"
@@ -50,23 +61,25 @@ IMAGE_ENTITIES = {"wrist_image": "camera/wrist", "tactile_left_image": "tactile/
 AXES = ("x", "y", "z")
 _MEDIA_TYPES = {"jpeg": "image/jpeg", "png": "image/png"}
 _AXIS_COLORS = ([230, 60, 60], [60, 170, 60], [60, 90, 230])
+FRAME_AXIS_M = 0.005  # axes drawn at each frame, a few millimetres long like the parts
+IMAGE_PLANE_M = 0.02  # where the 3-D view draws the wrist image in front of the camera
 
 
 def blueprint() -> rrb.Blueprint:
-    """Camera and tactile pads on the left, force and actions in the middle, the 3-D view on the right."""
+    """Camera and tactile pads on the left, the 3-D replay in the middle, force, actions and phases on the right."""
     tactile = rrb.Grid(*(rrb.Spatial2DView(origin=f"tactile/{name}", name=f"tactile {name.replace('_', ' ')}")
                          for name in ("left", "right", "left_diff", "right_diff")), grid_columns=2)
     return rrb.Blueprint(
         rrb.Horizontal(
             rrb.Vertical(rrb.Spatial2DView(origin="camera/wrist", name="wrist camera"), tactile),
+            rrb.Vertical(rrb.Spatial3DView(origin="/", contents=["+ /world/**", "+ /camera/**"], name="3-D replay"),
+                         rrb.TextDocumentView(origin="outcome", name="outcome"), row_shares=[5, 1]),
             rrb.Vertical(rrb.TimeSeriesView(origin="wrench/force", name="force [N]"),
                          rrb.TimeSeriesView(origin="action", name="action [m]"),
                          rrb.StateTimelineView(origin="phase", name="phase"),
                          rrb.TextLogView(origin="events", name="events"),
                          row_shares=[3, 2, 1, 1]),
-            rrb.Vertical(rrb.Spatial3DView(origin="world", name="TCP and target"),
-                         rrb.TextDocumentView(origin="outcome", name="outcome"), row_shares=[4, 1]),
-            column_shares=[2, 3, 3]),
+            column_shares=[2, 4, 3]),
         collapse_panels=True)
 
 
@@ -91,10 +104,12 @@ def export_episode(episode: Episode, path: str | Path, metrics: EpisodeMetrics |
     rec.save(path, default_blueprint=blueprint())
     rec.send_recording_name(episode.path.stem)
     rec.send_recording_start_time_nanos(episode.start_ns)  # the episode's, not the export's wall clock
+    outcome = metrics.outcome if metrics else str(episode.metadata.get("outcome", "unknown"))
     with rec:
         _log_images(rec, episode)
         _log_series(rec, episode)
-        _log_phase(rec, episode, settings, sidecar)
+        _log_scene(rec, episode, read_frames(episode.path))
+        _log_phase(rec, episode, settings, sidecar, outcome)
         _log_outcome(rec, episode, metrics)
     return path
 
@@ -150,14 +165,17 @@ def _log_series(rec: rr.RecordingStream, episode: Episode) -> None:
         rec.log(f"world/{name}", rr.Points3D.from_fields(radii=0.0004, colors=color, labels=name), static=True)
 
 
-def _log_phase(rec: rr.RecordingStream, episode: Episode, settings: RobotSettings, sidecar: dict | None) -> None:
+def _log_phase(rec: rr.RecordingStream, episode: Episode, settings: RobotSettings, sidecar: dict | None,
+               outcome: str) -> None:
     """Phases as segmented from force and position (as cdp-segment labels them), so rollouts and
-    real bags get them too; an episode that never touched the socket has none."""
+    real bags get them too; an episode that never touched the socket stays in approach, then ends in its outcome."""
     try:
-        phases = settings.segment(episode, POLICY_RATE_HZ, sidecar).labels
+        changes = settings.segment(episode, POLICY_RATE_HZ, sidecar).labels.changes()
     except (UnsegmentableEpisode, KeyError):
-        return
-    for stamp, phase in phases.changes():
+        changes = [(episode.start_ns, "approach")]
+        if outcome in ("success", "failure"):
+            changes.append((episode.end_ns, outcome))
+    for stamp, phase in changes:
         _set_time(rec, stamp)
         rec.log("phase", rr.StateChange(state=phase))
         rec.log("events", rr.TextLog(f"phase: {phase}", level="INFO"))
@@ -179,6 +197,151 @@ def _log_outcome(rec: rr.RecordingStream, episode: Episode, metrics: EpisodeMetr
     rec.log("outcome", rr.TextDocument("\n".join(lines), media_type="text/markdown"), static=True)
     _set_time(rec, episode.end_ns)
     rec.log("events", rr.TextLog(f"outcome: {outcome} ({reason})", level="INFO" if outcome == "success" else "WARN"))
+
+
+@dataclass
+class FrameTrack:
+    """One frame of a file's frame tree: its parent, and its pose there at each stamp (one stamp when fixed)."""
+
+    parent: str
+    fixed: bool
+    stamps_ns: np.ndarray
+    translations: np.ndarray  # (n, 3), m
+    quats_xyzw: np.ndarray  # (n, 4)
+
+    def at(self, stamp_ns: int) -> tuple[np.ndarray, np.ndarray]:
+        """The latest pose at ``stamp_ns`` (the first before the first stamp)."""
+        i = max(int(np.searchsorted(self.stamps_ns, stamp_ns, side="right")) - 1, 0)
+        return self.translations[i], self.quats_xyzw[i]
+
+
+@dataclass
+class SceneFrames:
+    frames: dict[str, FrameTrack] = field(default_factory=dict)
+    camera_info: object | None = None  # the wrist camera's first sensor_msgs/msg/CameraInfo
+
+    def entity(self, frame: str) -> str:
+        """The entity of a frame: its chain of parents under ``world`` (a root named world is that entity)."""
+        chain = [frame]
+        while chain[-1] in self.frames and len(chain) <= len(self.frames):
+            chain.append(self.frames[chain[-1]].parent)
+        chain = chain[::-1][1:] if chain[-1] == "world" else chain[::-1]
+        return "/".join(["world", *chain])
+
+    def world_pose(self, frame: str, stamp_ns: int) -> tuple[np.ndarray, np.ndarray]:
+        """The pose (translation, rotation matrix) of ``frame`` in its tree's root at ``stamp_ns``."""
+        translation, rotation = np.zeros(3), np.eye(3)
+        while frame in self.frames:
+            t, q = self.frames[frame].at(stamp_ns)
+            local = _rotation(q)  # of the frame in its parent
+            translation, rotation = local @ translation + t, local @ rotation
+            frame = self.frames[frame].parent
+        return translation, rotation
+
+
+def _rotation(q_xyzw: np.ndarray) -> np.ndarray:
+    x, y, z, w = q_xyzw / np.linalg.norm(q_xyzw)
+    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                     [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                     [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+
+
+def _quat_xyzw(rotation: np.ndarray) -> np.ndarray:
+    w = np.sqrt(max(1.0 + np.trace(rotation), 1e-12)) / 2
+    return np.array([(rotation[2, 1] - rotation[1, 2]) / (4 * w), (rotation[0, 2] - rotation[2, 0]) / (4 * w),
+                     (rotation[1, 0] - rotation[0, 1]) / (4 * w), w])
+
+
+def _viewer_messages(path: Path, topics: set[str]):
+    """(topic, decoded message) of ``topics`` in an episode file or bag folder, in file order: the streams the
+    episode reader leaves aside. A file that cannot give them (cut short, damaged) gives what it can."""
+    decoders = DecoderFactory()
+    try:
+        if is_bag(path):
+            bag = read_bag(path)
+            records = ((bag.schemas[bag.channels[m.channel_id].schema_id], bag.channels[m.channel_id], m)
+                       for m in bag.messages if bag.channels[m.channel_id].topic in topics)
+            for schema, channel, message in records:
+                yield channel.topic, decoders.decoder_for("cdr", schema)(message.data)
+            return
+        with path.open("rb") as stream:
+            for schema, channel, message in make_reader(stream).iter_messages(topics=sorted(topics)):
+                yield channel.topic, decoders.decoder_for("cdr", schema)(message.data)
+    except Exception:  # the reader has judged the file already: the replay keeps what could be read
+        return
+
+
+def read_frames(path: Path) -> SceneFrames:
+    """The frame tree (``/tf_static``, ``/tf``) and the wrist camera's intrinsics recorded in an episode."""
+    streams = VIEWER_STREAMS
+    topics = {streams["tf_static"].topic, streams["tf"].topic, streams["wrist_camera_info"].topic}
+    poses: dict[str, list] = {}
+    scene = SceneFrames()
+    for topic, message in _viewer_messages(path, topics):
+        if topic == streams["wrist_camera_info"].topic:
+            scene.camera_info = scene.camera_info or message
+            continue
+        for tf in message.transforms:
+            stamp = int(tf.header.stamp.sec) * 10**9 + int(tf.header.stamp.nanosec)
+            t, r = tf.transform.translation, tf.transform.rotation
+            poses.setdefault(tf.child_frame_id, []).append(
+                (tf.header.frame_id, topic == streams["tf_static"].topic, stamp, (t.x, t.y, t.z), (r.x, r.y, r.z, r.w)))
+    for child, rows in poses.items():
+        rows.sort(key=lambda row: row[2])
+        scene.frames[child] = FrameTrack(rows[-1][0], all(row[1] for row in rows),
+                                         np.array([row[2] for row in rows], dtype=np.int64),
+                                         np.array([row[3] for row in rows]), np.array([row[4] for row in rows]))
+    return scene
+
+
+def _log_scene(rec: rr.RecordingStream, episode: Episode, scene: SceneFrames) -> None:
+    """The 3-D replay: the frame tree, the TCP, the socket and plug as boxes, the wrist camera as a pinhole."""
+    for name, track in scene.frames.items():
+        entity = scene.entity(name)
+        rec.log(entity, rr.TransformAxes3D(FRAME_AXIS_M), static=True)
+        if track.fixed:
+            rec.log(entity, rr.Transform3D(translation=track.translations[-1],
+                                           quaternion=rr.Quaternion(xyzw=track.quats_xyzw[-1])), static=True)
+        else:
+            rec.send_columns(entity, indexes=[_times(track.stamps_ns)], columns=rr.Transform3D.columns(
+                translation=track.translations, quaternion=track.quats_xyzw))
+    tcp = episode.series.get("tcp_pose")
+    if "gripper" not in scene.frames and tcp is not None:
+        rec.log("world/gripper", rr.TransformAxes3D(FRAME_AXIS_M), static=True)
+        rec.send_columns("world/gripper", indexes=[_times(tcp.stamps_ns)],
+                         columns=rr.Transform3D.columns(translation=tcp.values))
+    _log_boxes(rec, episode, scene)
+    wrist = episode.images.get("wrist_image")
+    info = scene.camera_info
+    if wrist is None or info is None or "wrist_camera" not in scene.frames:
+        return
+    poses = [scene.world_pose("wrist_camera", int(stamp)) for stamp in wrist.stamps_ns]
+    rec.send_columns("camera", indexes=[_times(wrist.stamps_ns)], columns=rr.Transform3D.columns(
+        translation=[t for t, _ in poses], quaternion=[_quat_xyzw(r) for _, r in poses]))
+    rec.log("camera/wrist", rr.Pinhole(image_from_camera=np.asarray(info.k, dtype=float).reshape(3, 3),
+                                       resolution=[int(info.width), int(info.height)],
+                                       image_plane_distance=IMAGE_PLANE_M), static=True)
+
+
+def _log_boxes(rec: rr.RecordingStream, episode: Episode, scene: SceneFrames) -> None:
+    """The plug housing (its frame at the tip) and the socket's cavity (its frame at the mouth), from the spec."""
+    spec = episode.metadata.get("connector_spec")
+    if not isinstance(spec, dict):
+        return
+    mm = 1e-3
+    width, depth, height = (spec["housing_width_mm"] * mm, spec["housing_depth_mm"] * mm,
+                            spec["housing_height_mm"] * mm)
+    clearance, mating = spec["clearance_mm"] * mm, spec["mating_depth_mm"] * mm
+    to_rgb = lambda rgba: [int(round(255 * c)) for c in rgba[:3]]  # noqa: E731
+    if "plug" in scene.frames:
+        rec.log(f"{scene.entity('plug')}/housing", rr.Boxes3D(
+            centers=[[0, 0, height / 2]], half_sizes=[[width / 2, depth / 2, height / 2]],
+            colors=[to_rgb(spec["housing_rgba"])], fill_mode="solid", labels=[str(spec.get("name", "plug"))]),
+            static=True)
+    if "socket" in scene.frames:
+        rec.log(f"{scene.entity('socket')}/cavity", rr.Boxes3D(
+            centers=[[0, 0, -mating / 2]], half_sizes=[[width / 2 + clearance, depth / 2 + clearance, mating / 2]],
+            colors=[to_rgb(spec["socket_rgba"])], labels=["socket"]), static=True)
 
 
 def viewer_available() -> str | None:

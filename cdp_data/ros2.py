@@ -93,6 +93,33 @@ def vector3_stamped(stamp_ns: int, frame_id: str, vector: np.ndarray):
                                                  vector=t["geometry_msgs/msg/Vector3"](x=v[0], y=v[1], z=v[2]))
 
 
+def transform_stamped(stamp_ns: int, parent: str, child: str, position, quat_wxyz=(1.0, 0.0, 0.0, 0.0)):
+    t = _types()
+    p = [float(x) for x in position]
+    w, x, y, z = (float(v) for v in quat_wxyz)
+    return t["geometry_msgs/msg/TransformStamped"](
+        header=header(stamp_ns, parent), child_frame_id=child,
+        transform=t["geometry_msgs/msg/Transform"](translation=t["geometry_msgs/msg/Vector3"](x=p[0], y=p[1], z=p[2]),
+                                                   rotation=t["geometry_msgs/msg/Quaternion"](x=x, y=y, z=z, w=w)))
+
+
+def tf_message(transforms: list):
+    return _types()["tf2_msgs/msg/TFMessage"](transforms=transforms)
+
+
+def camera_info(stamp_ns: int, frame_id: str, width: int, height: int, fovy_deg: float):
+    """A distortion-free pinhole of square pixels with the principal point at the image centre (a MuJoCo camera)."""
+    t = _types()
+    f = height / 2 / np.tan(np.deg2rad(fovy_deg) / 2)
+    cx, cy = width / 2, height / 2
+    return t["sensor_msgs/msg/CameraInfo"](
+        header=header(stamp_ns, frame_id), height=height, width=width, distortion_model="plumb_bob",
+        d=np.zeros(5), k=np.array([f, 0, cx, 0, f, cy, 0, 0, 1], dtype=np.float64),
+        r=np.eye(3).ravel(), p=np.array([f, 0, cx, 0, 0, f, cy, 0, 0, 0, 1, 0], dtype=np.float64),
+        binning_x=0, binning_y=0,
+        roi=t["sensor_msgs/msg/RegionOfInterest"](x_offset=0, y_offset=0, height=0, width=0, do_rectify=False))
+
+
 def string(text: str):
     return _types()["std_msgs/msg/String"](data=text)
 

@@ -48,11 +48,16 @@ def _fail(message: str, code: int = 2) -> None:
               help="Our shards (for cdp-train), or a LeRobot v3 dataset.")
 @click.option("--replace", is_flag=True,
               help="With --format lerobot: rebuild the LeRobot dataset in --out from RUNS instead of adding to it.")
+@click.option("--lerobot-images", is_flag=True,
+              help="With --format lerobot: store the cameras as images in the data Parquet instead of VP9 videos "
+                   "(no video decoder needed to read them).")
 def main(runs: tuple[Path, ...], out: Path, robot: Path | None, topic_map: Path | None, rate_hz: float,
-         config_path: Path | None, check: bool, no_tactile: bool, fmt: str, replace: bool) -> None:
+         config_path: Path | None, check: bool, no_tactile: bool, fmt: str, replace: bool,
+         lerobot_images: bool) -> None:
     """Segment episodes (RUNS: .mcap files, rosbag2 bag folders, or directories of them) and add them to a dataset.
 
-    A dataset is only ever added to; a non-empty --out that is not a dataset made by cdp-segment is refused.
+    A dataset is added to (a LeRobot one rebuilt with --replace); a non-empty --out that is not a dataset made by
+    cdp-segment is refused.
     Exits 1 when no episode could be used."""
     try:
         settings = settings_from_options(robot, topic_map, config_path)
@@ -64,11 +69,13 @@ def main(runs: tuple[Path, ...], out: Path, robot: Path | None, topic_map: Path 
         _fail(f"no episodes (.mcap files or rosbag2 bag folders) in {', '.join(map(str, runs))}")
     if replace and fmt != "lerobot":
         _fail("--replace applies to --format lerobot only (shards are only ever added to)")
+    if lerobot_images and fmt != "lerobot":
+        _fail("--lerobot-images applies to --format lerobot only (shards always store images)")
     try:
         if fmt == "lerobot":
             from cdp_data.lerobot_export import LeRobotWriter
 
-            writer = LeRobotWriter(out, rate_hz, image_features, replace=replace)
+            writer = LeRobotWriter(out, rate_hz, image_features, replace=replace, video=not lerobot_images)
         else:
             writer = ShardWriter(out, rate_hz, image_features)
         summary = segment_into(writer, files, settings, rate_hz, check, progress=True)

@@ -9,8 +9,11 @@ Layout of a dataset directory::
 
 Columns follow LeRobot's naming. Images are stored encoded: the wrist camera as the JPEG recorded
 in the episode (not re-encoded), tactile pads as PNG (lossless, because the policy subtracts the
-first frame). Vectors are fixed-size lists of float32. ``privileged.plug_in_hand`` is the simulator's
-ground truth of where the plug tip sits in the gripper (a training target, never a policy input);
+first frame), each a plain binary column that 🤗 datasets reads as an ``Image()`` feature once cast
+(``cast_column(name, Image())``). Vectors are fixed-size lists of float32. ``task_index`` numbers the
+manifest's ``tasks`` (one per connector, its text as the LeRobot export's), beside ``connector``.
+``privileged.plug_in_hand`` is the simulator's ground truth of where the plug tip sits in the gripper
+(a training target, never a policy input);
 it is NaN for episodes that do not record it, such as real robots' bags. A bag without an action
 topic gets the increments of consecutive target (else TCP) poses as actions, and one without target
 poses its TCP as the state's target (``action_source``; cdp-segment says so). Adding episodes writes new
@@ -34,6 +37,7 @@ import pyarrow.parquet as pq
 from cdp_data.errors import DatasetError, IncompatibleEpisode
 from cdp_data.mcap_reader import Episode, SynchronizedSteps
 from cdp_data.segment import Segmentation
+from cdp_sim.lerobot_env import task_description
 from cdp_sim.sensors import TACTILE_FINGERS
 
 SCHEMA_VERSION = 1
@@ -52,13 +56,14 @@ def vector_features(plug_in_hand: bool) -> dict[str, int]:
     return {**VECTOR_FEATURES, PLUG_IN_HAND: 3} if plug_in_hand else VECTOR_FEATURES
 
 
-def arrow_schema(image_features: list[str], plug_in_hand: bool = True) -> pa.Schema:
+def arrow_schema(image_features: list[str], plug_in_hand: bool = True, task_index: bool = True) -> pa.Schema:
     fields = [pa.field(name, pa.binary()) for name in image_features]
     fields += [pa.field(name, pa.list_(pa.float32(), n)) for name, n in vector_features(plug_in_hand).items()]
     fields += [pa.field("timestamp", pa.float32()), pa.field("frame_index", pa.int64()),
                pa.field("episode_index", pa.int64()), pa.field("index", pa.int64()),
                pa.field("phase", pa.dictionary(pa.int32(), pa.string())),
                pa.field("connector", pa.dictionary(pa.int32(), pa.string()))]
+    fields += [pa.field("task_index", pa.int64())] if task_index else []
     return pa.schema(fields, metadata={"contactdp.schema_version": str(SCHEMA_VERSION)})
 
 
@@ -115,7 +120,15 @@ def episode_columns(episode: Episode, seg: Segmentation, image_features: list[st
     return columns
 
 
-def _table(columns: dict, schema: pa.Schema, episode_index: int, first_index: int, connector: str) -> pa.Table:
+def episode_task(episode: Episode, connector: str) -> str:
+    """The task text of an episode (``cdp_sim.lerobot_env.task_description``): its connector's display name, from
+    the spec the episode recorded, else the shipped connector's, else the connector's name."""
+    spec = episode.metadata.get("connector_spec")
+    return task_description(spec["display_name"] if isinstance(spec, dict) and "display_name" in spec else connector)
+
+
+def _table(columns: dict, schema: pa.Schema, episode_index: int, first_index: int, connector: str,
+           task_index: int) -> pa.Table:
     n = len(columns["frame_index"])
     arrays = []
     for f in schema:
@@ -129,6 +142,8 @@ def _table(columns: dict, schema: pa.Schema, episode_index: int, first_index: in
             arrays.append(pa.array(np.arange(first_index, first_index + n, dtype=np.int64)))
         elif name == "connector":
             arrays.append(pa.array([connector] * n).dictionary_encode())
+        elif name == "task_index":
+            arrays.append(pa.array(np.full(n, task_index, dtype=np.int64)))
         elif name == "phase":
             arrays.append(pa.array(columns["phase"]).dictionary_encode())
         else:
@@ -243,7 +258,9 @@ class ShardWriter:
                              if "shape" in self.manifest["features"][f]}
         # A dataset made before the column existed keeps its schema.
         self.plug_in_hand = existing is None or PLUG_IN_HAND in existing["features"]
-        self.schema = arrow_schema(self.image_features, self.plug_in_hand)
+        self.task_index = existing is None or "task_index" in existing["features"]
+        self.schema = arrow_schema(self.image_features, self.plug_in_hand, self.task_index)
+        self._tasks = {t["task"]: t for t in self.manifest.get("tasks", [])}
         self._sources = {e["source"] for e in self.manifest["episodes"]}
         self._tables: list[pa.Table] = []
         self._new_episodes: list[dict] = []
@@ -269,7 +286,9 @@ class ShardWriter:
             raise IncompatibleEpisode(mismatch)
         columns = episode_columns(episode, seg, self.image_features)
         connector = seg.facts["connector"]
-        table = _table(columns, self.schema, self._next_episode, self._next_row, connector)
+        text = episode_task(episode, connector)
+        task = self._tasks.setdefault(text, {"task_index": len(self._tasks), "task": text, "connector": connector})
+        table = _table(columns, self.schema, self._next_episode, self._next_row, connector, task["task_index"])
         n = table.num_rows
         for name in VECTOR_FEATURES:
             stats = RunningStats.of(columns[name])
@@ -279,7 +298,8 @@ class ShardWriter:
             span = phases.setdefault(phase, [float(t), float(t)])
             span[1] = float(t)
         label_name = f"labels/episode-{self._next_episode:06d}.parquet"
-        row = {"episode_index": self._next_episode, "connector": connector, "outcome": seg.facts["outcome"],
+        row = {"episode_index": self._next_episode, "connector": connector, "task_index": task["task_index"],
+               "outcome": seg.facts["outcome"],
                "termination_reason": seg.facts["termination_reason"], "duration_s": seg.facts["duration_s"],
                "fz_mean_n": seg.facts["fz_mean_n"], "fz_max_n": seg.facts["fz_max_n"], "phases": phases,
                "row_from": self._next_row, "row_to": self._next_row + n, "length": n, "shard": self.shard_name,
@@ -321,7 +341,9 @@ class ShardWriter:
                for name in self.image_features},
             **{name: {"dtype": "float32", "shape": [n]} for name, n in vector_features(self.plug_in_hand).items()},
             "timestamp": {"dtype": "float32", "shape": [1]}, "phase": {"dtype": "string"},
-            "connector": {"dtype": "string"}}
+            "connector": {"dtype": "string"}, **({"task_index": {"dtype": "int64"}} if self.task_index else {})}
+        if self.task_index:
+            manifest["tasks"] = list(self._tasks.values())
         manifest["stats"] = {k: v.as_dict() for k, v in self._stats.items()}
         manifest["episodes"] = manifest["episodes"] + self._new_episodes
         manifest["shards"] = manifest["shards"] + [self.shard_name]

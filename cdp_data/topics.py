@@ -78,6 +78,42 @@ ROBOT_STREAMS: dict[str, TopicSpec] = {s.key: s for s in (
 )}
 STREAMS: dict[str, TopicSpec] = {**CONTRACT, **ROBOT_STREAMS}
 
+# What a sim log also writes for the tools users already use and the episode reader may ignore: the frame tree for
+# Foxglove's 3-D panel and Rerun, the camera's intrinsics, and the episode's facts as a message (rosbags-convert drops
+# MCAP metadata records). A sim log writes the outcome stream above too, at its end.
+VIEWER_STREAMS: dict[str, TopicSpec] = {s.key: s for s in (
+    TopicSpec("tf_static", "/tf_static", ("tf2_msgs/msg/TFMessage",), "event", False,
+              "the frames that do not move in an episode (FRAMES), once at its start"),
+    TopicSpec("tf", "/tf", ("tf2_msgs/msg/TFMessage",), "policy", False,
+              "the frames that move (FRAMES), at each observation"),
+    TopicSpec("wrist_camera_info", "/wrist_camera/camera_info", ("sensor_msgs/msg/CameraInfo",), "policy", False,
+              "the wrist camera's intrinsics (pinhole, no distortion), with each image"),
+    TopicSpec("episode_metadata", "/episode/metadata", ("std_msgs/msg/String",), "event", False,
+              "the episode's facts (the contactdp.episode metadata record) as one JSON object, at its end"),
+)}
+WRITTEN_STREAMS: dict[str, TopicSpec] = {**STREAMS, **VIEWER_STREAMS}
+
+
+@dataclass(frozen=True)
+class FrameSpec:
+    name: str
+    parent: str | None
+    moves: bool  # on /tf (else /tf_static)
+    description: str
+
+
+# The frame tree of a sim log, in ROS names: every message's header.frame_id is one of these.
+FRAMES: dict[str, FrameSpec] = {f.name: f for f in (
+    FrameSpec("world", None, False, "z = 0 at the socket mouth, z up"),
+    FrameSpec("socket", "world", False, "the socket's centre at its mouth (the episode's drawn offset)"),
+    FrameSpec("gripper", "world", True, "the TCP, midway between the pads; the measured TCP pose (/tcp_pose)"),
+    FrameSpec("ft_sensor", "gripper", False, "the wrist F/T sensor at the flange; the wrench's frame"),
+    FrameSpec("wrist_camera", "gripper", False, "the wrist camera, optical convention (z forward, x right, y down)"),
+    FrameSpec("tactile_left", "gripper", False, "the left pad's gel surface centre, +y into the gel"),
+    FrameSpec("tactile_right", "gripper", False, "the right pad's gel surface centre, +y into the gel"),
+    FrameSpec("plug", "gripper", True, "the plug tip (sim truth, as /sim/plug_in_hand)"),
+)}
+
 # The vectors of each numeric stream, three components each, with the units they may be recorded in.
 _VECTOR_PARTS: dict[str, tuple[tuple[str, dict[str, float]], ...]] = {
     "wrench": (("force", FORCE_UNITS), ("torque", TORQUE_UNITS)),

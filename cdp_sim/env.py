@@ -22,7 +22,7 @@ from cdp_sim.config import SimConfig
 from cdp_sim.connectors import ConnectorSpec, load_connector
 from cdp_sim.controller import HybridController
 from cdp_sim.scene import build_scene_xml, scene_layout
-from cdp_sim.sensors import ForceTorqueSensor, TactilePad, WristCamera
+from cdp_sim.sensors import TACTILE_FINGERS, ForceTorqueSensor, TactilePad, WristCamera
 
 TERMINATION_REASONS = ("success", "safety_xy", "force_limit", "timeout")
 
@@ -71,9 +71,11 @@ class InsertionEnv(gym.Env):
         self._jittered_geoms = np.flatnonzero(np.isin(m.geom_bodyid, [self._ids["socket"], self._ids["plug"]]))
         self._carriage_origin = m.body_pos[self._ids["carriage"]].copy()
 
+        self._pad_sites = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, f"pad_{side}") for side in TACTILE_FINGERS]
+
         self.camera = WristCamera(m, self.cfg.camera, self.cfg.noise.camera_std)
         self.pads = {side: TactilePad(m, f"pad_{side}", self.cfg.tactile, self.cfg.noise.tactile_std, pattern_seed=i)
-                     for i, side in enumerate(("left", "right"))}
+                     for i, side in enumerate(TACTILE_FINGERS)}
         self.ft = ForceTorqueSensor(m, self.cfg.noise, self.cfg.noise.ft_cutoff_hz)
         self.controller = HybridController(self.cfg.controller, self._carriage_origin)
         self.observation_space = self._make_observation_space()
@@ -91,10 +93,8 @@ class InsertionEnv(gym.Env):
         vec = lambda n: gym.spaces.Box(-np.inf, np.inf, (n,), np.float32)  # noqa: E731
         return gym.spaces.Dict({
             "wrist_rgb": gym.spaces.Box(0, 255, self.camera.shape, np.uint8),
-            "tactile_left": tactile_rgb,
-            "tactile_right": tactile_rgb,
-            "tactile_left_depth": tactile_depth,
-            "tactile_right_depth": tactile_depth,
+            **{f"tactile_{side}": tactile_rgb for side in TACTILE_FINGERS},
+            **{f"tactile_{side}_depth": tactile_depth for side in TACTILE_FINGERS},
             "wrench": vec(6),
             "tcp_pos": vec(3),
             "target_pos": vec(3),
@@ -149,8 +149,23 @@ class InsertionEnv(gym.Env):
         self._time_s = 0.0
         obs = self._observe(self.ft.measure(raw[-1], rng))
         info = {"time_s": 0.0, "success": False, "termination_reason": None, "seed": seed, "draw": self.draw.as_dict(),
-                "privileged": dict(self._privileged), "connector": self.spec_connector.name}
+                "privileged": dict(self._privileged), "connector": self.spec_connector.name,
+                "sensor_frames": self.sensor_frames()}
         return obs, info
+
+    def sensor_frames(self) -> dict[str, dict]:
+        """Where the F/T sensor (``ft``), the wrist camera and the tactile pads sit in the gripper frame (the TCP), as
+        a robot's URDF gives them: position (m) and rotation (quaternion w, x, y, z; the camera's in MuJoCo's
+        convention, looking along its -z with y up), and the camera's vertical field of view."""
+        m = self.model
+        ft = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, "ft")
+        camera = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_CAMERA, "wrist")
+        frames = {"ft": (m.site_pos[ft], m.site_quat[ft]), "wrist_camera": (m.cam_pos[camera], m.cam_quat[camera])}
+        frames |= {f"pad_{side}": (m.site_pos[site], m.site_quat[site])
+                   for side, site in zip(TACTILE_FINGERS, self._pad_sites, strict=True)}
+        out = {name: {"position_m": pos.tolist(), "quat_wxyz": quat.tolist()} for name, (pos, quat) in frames.items()}
+        out["wrist_camera"]["fovy_deg"] = float(m.cam_fovy[camera])
+        return out
 
     def _tcp_true(self) -> np.ndarray:
         return self.data.xpos[self._ids["gripper"]].copy()

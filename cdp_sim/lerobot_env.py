@@ -24,6 +24,8 @@ loop hands the policy; ``LeRobotPolicy`` runs a LeRobot policy in our evaluator;
 
 from __future__ import annotations
 
+import contextlib
+import functools
 import math
 from collections.abc import Callable, Sequence
 
@@ -31,14 +33,26 @@ import cv2
 import gymnasium as gym
 import numpy as np
 
+from cdp_sim.connectors import ConnectorSpec, load_connector
+from cdp_sim.errors import ConfigError
+
 STATE_NAMES = ["tcp_x", "tcp_y", "tcp_z", "target_x", "target_y", "target_z", "fx", "fy", "fz", "tx", "ty", "tz"]
 CAMERAS = ("wrist", "tactile_left", "tactile_right")
 _NATIVE_IMAGE = {"wrist": "wrist_rgb", "tactile_left": "tactile_left", "tactile_right": "tactile_right"}
 
 
-def task_description(connector: str) -> str:
-    """The task text of a connector, as the LeRobot export writes it."""
-    return f"insert the {connector} plug into its socket"
+def task_description(connector: str | ConnectorSpec) -> str:
+    """The task text of a connector (a spec or a name), the same in the env and the LeRobot export: its display name
+    in a sentence. A name that is no shipped connector (a robot's own, or a display name) stands for itself."""
+    name = connector.display_name if isinstance(connector, ConnectorSpec) else _display_name(connector)
+    return f"insert the {name} plug into its socket"
+
+
+@functools.cache
+def _display_name(connector: str) -> str:
+    with contextlib.suppress(ConfigError):
+        return load_connector(connector).display_name
+    return connector
 
 
 def lerobot_observation(obs: dict) -> dict:
@@ -84,7 +98,7 @@ class LeRobotObservation(gym.Wrapper):
             "agent_pos": vector(len(STATE_NAMES)),
             "wrench": vector(6),
         })
-        self.task = task_description(base.spec_connector.name)
+        self.task = task_description(base.spec_connector)
         self.task_description = self.task
         task = base.cfg.task
         self._max_episode_steps = math.ceil(task.t_max_s * base.cfg.controller.policy_rate_hz - 1e-9)

@@ -113,7 +113,7 @@ def test_lerobot_layout_is_the_lerobot_exports_with_tactile_at_the_wrists_size()
     assert obs["agent_pos"].dtype == np.float32 and obs["wrench"].shape == (6,)
     assert STATE_NAMES == EXPORT_STATE_NAMES
     assert env.get_wrapper_attr("task") == env.get_wrapper_attr("task_description") == \
-        "insert the te_umnl_15 plug into its socket"
+        "insert the TE Universal MATE-N-LOK 15-pos (white) plug into its socket"
     assert env.get_wrapper_attr("_max_episode_steps") == 120 and info["is_success"] is False
     _, _, _, _, info = env.step(np.zeros(3, np.float32))
     assert info["is_success"] is False

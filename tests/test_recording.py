@@ -14,7 +14,7 @@ from cdp_data.errors import EpisodeFileError, TopicMapError
 from cdp_data.mcap_reader import read_episode
 from cdp_data.mcap_writer import EpisodeWriter
 from cdp_data.recorder import EpisodeRecorder, stamp_ns
-from cdp_data.topics import CONTRACT, load_topic_map
+from cdp_data.topics import CONTRACT, ROBOT_STREAMS, VIEWER_STREAMS, load_topic_map
 from cdp_sim.demonstrator import ScriptedDemonstrator
 from cdp_sim.env import InsertionEnv
 from cdp_sim.rollout import Transition, run_episode
@@ -102,11 +102,11 @@ def test_an_independent_ros2_reader_deserializes_every_message(recorded):
             typestore.register(get_types_from_msg(connection.msgdef.data, connection.msgtype))
             assert connection.ext.offered_qos_profiles, connection.topic
         topics = {c.topic for c in reader.connections}
-        assert topics == {spec.topic for spec in CONTRACT.values()}
+        assert topics == {s.topic for s in (*CONTRACT.values(), *VIEWER_STREAMS.values(), ROBOT_STREAMS["outcome"])}
         for connection, _, raw in reader.messages():
             message = typestore.deserialize_cdr(raw, connection.msgtype)
             assert message.__msgtype__ == connection.msgtype
-            count += 1
+            count += connection.topic in {spec.topic for spec in CONTRACT.values()}
     episode = read_episode(recorded[0])
     ours = sum(len(s.values) for s in episode.series.values()) + sum(len(s) for s in episode.images.values())
     assert count == ours + len(episode.labels["phase"].values) > 1000
