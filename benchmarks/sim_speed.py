@@ -1,12 +1,17 @@
 """How fast the simulator makes scripted demonstrations, and where an episode's wall time goes.
 
 Goal: at least 3 scripted demos per second per core, with all sensors on (wrist camera, both
-tactile pads, F/T), so that collecting a data set is bounded by the number of cores, not by days.
+tactile pads, F/T), so that collecting a data set is bounded by the number of cores, not by days; and, for
+settings whose episodes last as long as real insertions (v2), an all-sensor real-time factor of at least 10.
 
 Run from the repository root::
 
     python benchmarks/sim_speed.py                      # 20 episodes of te_mini_umnl_6, a table
     python benchmarks/sim_speed.py --episodes 5 --json  # one JSON object of the figures
+    python benchmarks/sim_speed.py --profile default --profile v2 --seed 500000  # v1 and v2 in one run
+
+Each ``--profile`` (``default``: today's ``SimConfig()``; otherwise a settings profile or file, whose
+``[scripted]`` table also configures the demonstrator) is measured in turn in the same process.
 
 Episodes run one after another in this process (one core), after one untimed warm-up episode. The
 env's internals are wrapped on the instance with timers: physics is ``_advance_tick`` (the physics
@@ -27,12 +32,13 @@ from dataclasses import dataclass
 
 from _table import format_table
 
-from cdp_sim.config import SimConfig
-from cdp_sim.demonstrator import ScriptedDemonstrator
+from cdp_sim.config import SimConfig, load_sim_config
+from cdp_sim.demonstrator import ScriptedDemonstrator, make_scripted_controller
 from cdp_sim.env import InsertionEnv
 from cdp_sim.rollout import run_episode
 
 GOAL_DEMOS_PER_S_PER_CORE = 3.0
+GOAL_REALTIME_FACTOR = 10.0  # sim s per wall s with all sensors, per core (issue #26: v2 keeps it)
 PARTS = ("physics", "render", "tactile")
 
 
@@ -75,10 +81,13 @@ def bare_physics_s(env: InsertionEnv, seed: int, nstep: int) -> float:
     return time.perf_counter() - start
 
 
-def measure(connector: str, episodes: int, seed: int) -> dict:
-    cfg = SimConfig()
+def measure(connector: str, episodes: int, seed: int, profile: str = "default") -> dict:
+    cfg = SimConfig() if profile == "default" else load_sim_config(profile)
     env = InsertionEnv(connector, cfg)
-    demonstrator = ScriptedDemonstrator(cfg.controller)
+    if profile == "default":
+        demonstrator = ScriptedDemonstrator(cfg.controller)
+    else:
+        demonstrator = make_scripted_controller(env, profile)
     try:
         run_episode(env, demonstrator, seed + episodes)  # untimed warm-up: first renders, allocations
         timers = instrument(env)
@@ -101,6 +110,7 @@ def measure(connector: str, episodes: int, seed: int) -> dict:
     episode_ms["total"] = 1e3 * wall / episodes
     demos_per_s = episodes / wall
     return {
+        "profile": profile,
         "connector": connector,
         "episodes": episodes,
         "seed": seed,
@@ -139,9 +149,10 @@ def table(f: dict) -> str:
     rows.append(("episode: bare physics (baseline)", f"{bare_ms:.1f}", "ms", 1.0))
     lines = format_table([(a, b, c, f"{r:.2f}x") for a, b, c, r in rows], ("figure", "value", "unit", "vs bare"))
     lines.append("")
-    lines.append(f"{f['connector']}, {f['episodes']} episodes from seed {f['seed']}: success rate "
-                 f"{f['success_rate']:.0%}, {f['sim_s_per_episode']:.2f} sim s per episode; goal "
-                 f"{'met' if f['meets_goal'] else 'NOT met'}")
+    lines.append(f"{f['profile']} settings, {f['connector']}, {f['episodes']} episodes from seed {f['seed']}: "
+                 f"success rate {f['success_rate']:.0%}, {f['sim_s_per_episode']:.2f} sim s per episode; goal "
+                 f"{'met' if f['meets_goal'] else 'NOT met'}; all-sensor real-time factor "
+                 f"{'>=' if f['episode_sim_rate'] >= GOAL_REALTIME_FACTOR else '<'} {GOAL_REALTIME_FACTOR:g}")
     return "\n".join(lines)
 
 
@@ -150,12 +161,15 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=20, help="timed episodes (default 20)")
     parser.add_argument("--connector", default="te_mini_umnl_6", help="connector name or spec path")
     parser.add_argument("--seed", type=int, default=0, help="seed of the first timed episode")
-    parser.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
+    parser.add_argument("--profile", action="append", default=None,
+                        help="'default' (SimConfig()) or a settings profile/file; repeat to compare in one run")
+    parser.add_argument("--json", action="store_true", help="print one JSON object per profile instead of a table")
     args = parser.parse_args()
     if args.episodes < 1:
         parser.error("--episodes must be at least 1")
-    figures = measure(args.connector, args.episodes, args.seed)
-    print(json.dumps(figures) if args.json else table(figures))
+    for profile in args.profile or ["default"]:
+        figures = measure(args.connector, args.episodes, args.seed, profile)
+        print(json.dumps(figures) if args.json else table(figures) + "\n", flush=True)
 
 
 if __name__ == "__main__":

@@ -150,6 +150,12 @@ class EpisodeRecorder:
             "controller_config": self.controller_config,
             # z_th of the paper's insertion phase: the TCP height at which this plug is fully mated.
             "mated_tcp_z_m": info.get("privileged", {}).get("mated_tcp_z_m"),
+            # Every rollout's, a policy's as well as a demo's: how deep contacts sank in, the largest forces.
+            "max_penetration_m": result.max_penetration_m,
+            "max_wall_penetration_m": result.max_wall_penetration_m,
+            "peak_fz_n": result.peak_fz_n,
+            "peak_lateral_force_n": result.peak_lateral_force_n,
+            **({"latched": result.latched} if sim_config.latch.detent_force_n > 0 else {}),
             "sim_config": sim_table,
             "sim_config_hash": table_digest(sim_table),
             **spec,

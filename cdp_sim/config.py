@@ -7,8 +7,10 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from importlib import resources
 from pathlib import Path
 
+from cdp_sim.errors import ConfigError
 from cdp_sim.tomlconfig import dataclass_from_dict, read_toml
 
 # High-level (dx, dy, dz) increments per second: the policy's step rate, also the rate of a dataset's rows.
@@ -38,6 +40,12 @@ class PhysicsConfig:
     # exceeds the grasp's friction (μ x grip force, both pads), and stays where it slid: an in-hand pose
     # change that the wrench no longer shows once the force is gone. inf: the plug never slips.
     grasp_slip_force_n: float = float("inf")
+    # The rotations and the normal compression a parallel grasp pins only as stiffly as its gels: roll about the
+    # pad surface's horizontal axis (x), yaw about the finger axis (z), the housing shifting across the pads (y)
+    # as one gel compresses and the other relaxes. inf: pinned, no joint (v1).
+    grasp_roll_stiffness_nm_per_rad: float = float("inf")
+    grasp_yaw_stiffness_nm_per_rad: float = float("inf")
+    grasp_normal_stiffness_n_per_m: float = float("inf")
 
     def __post_init__(self) -> None:
         if self.dt_s <= 0 or self.solref_timeconst_s < 2 * self.dt_s:
@@ -46,6 +54,10 @@ class PhysicsConfig:
             raise ValueError("physics: grasp_tilt_stiffness_nm_per_rad and grasp_shear_stiffness_n_per_m must be > 0")
         if self.grasp_slip_force_n <= 0:
             raise ValueError("physics: grasp_slip_force_n must be > 0 (inf for a grasp that never slips)")
+        for name in ("grasp_roll_stiffness_nm_per_rad", "grasp_yaw_stiffness_nm_per_rad",
+                     "grasp_normal_stiffness_n_per_m"):
+            if getattr(self, name) <= 0:
+                raise ValueError(f"physics: {name} must be > 0 (inf pins that motion)")
 
 
 @dataclass(frozen=True)
@@ -120,11 +132,39 @@ class RandomizationConfig:
     # Measured on TE 6-pos (100 DART demos, ContactDP 30 epochs, 50 episodes each): [0.1, 1] left zero-shot
     # TE black where it was (7 against 6 successes) and cost in-domain success (8 against 37).
     housing_brightness: tuple[float, float] = (1.0, 1.0)
+    # The grip force, relative to the nominal one, drawn in this range: how far the housing presses into each gel
+    # (tactile.squeeze_m) and the force at which it slips over them (physics.grasp_slip_force_n) scale with it.
+    grip_force_scale: tuple[float, float] = (1.0, 1.0)
+    # The bench's brightness scaled by a factor drawn in this range, apart from the connector's.
+    bench_brightness: tuple[float, float] = (1.0, 1.0)
 
     def __post_init__(self) -> None:
-        low, high = self.housing_brightness
-        if not 0 < low <= high:
-            raise ValueError("randomization: housing_brightness must be [low, high] with 0 < low <= high")
+        for name in ("housing_brightness", "grip_force_scale", "bench_brightness"):
+            low, high = getattr(self, name)
+            if not 0 < low <= high:
+                raise ValueError(f"randomization: {name} must be [low, high] with 0 < low <= high")
+
+
+@dataclass(frozen=True)
+class LatchConfig:
+    """What resists the plug as it mates: the contacts' sliding friction once the pins engage, then the housing's
+    latch arm riding over its catch (a detent) and clicking in. Off by default: v1 mates on depth alone."""
+
+    detent_force_n: float = 0.0  # peak force of the latch arm over its catch; 0: no latch
+    detent_travel_m: float = 0.0008  # from the arm meeting the catch to the click
+    latched_above_mated_m: float = 0.0003  # the click: this far above full mating depth
+    contact_drag_n_per_pin: float = 0.0  # each pin's sliding friction while engaged
+    # The contacts' springs deflect this far before they slide, which keeps the friction force smooth for MuJoCo.
+    contact_drag_slip_m: float = 0.0001
+
+    def __post_init__(self) -> None:
+        if self.detent_force_n < 0 or self.contact_drag_n_per_pin < 0:
+            raise ValueError("latch: detent_force_n and contact_drag_n_per_pin must be >= 0")
+        if self.detent_travel_m <= 0 or self.latched_above_mated_m < 0 or self.contact_drag_slip_m <= 0:
+            raise ValueError("latch: need detent_travel_m > 0, latched_above_mated_m >= 0 and contact_drag_slip_m > 0")
+
+
+SUCCESS_CRITERIA = ("depth", "latched")
 
 
 @dataclass(frozen=True)
@@ -132,9 +172,18 @@ class TaskConfig:
     t_max_s: float = 12.0
     safety_xy_m: float = 0.006  # |x - x*| or |y - y*| beyond this ends the episode
     force_limit_n: float = 25.0  # |Fz| beyond this is damage
-    success_depth_margin_m: float = 0.0008  # mated when within this of full mating depth
+    # |(Fx, Fy)| beyond this stops the robot, as a real cell's lateral-force guard does; inf: no guard (v1).
+    lateral_force_limit_n: float = float("inf")
+    success_depth_margin_m: float = 0.0008  # "depth": mated when within this of full mating depth
+    success: str = "depth"  # or "latched": the latch has clicked in (needs latch.detent_force_n > 0)
     start_height_m: float = 0.006  # plug tip above the socket mouth at reset
     settle_s: float = 0.1  # at reset: physics settles, then the F/T is tared
+
+    def __post_init__(self) -> None:
+        if self.success not in SUCCESS_CRITERIA:
+            raise ValueError(f"task: success must be one of {', '.join(SUCCESS_CRITERIA)}, got '{self.success}'")
+        if self.t_max_s <= 0 or self.lateral_force_limit_n <= 0 or self.force_limit_n <= 0:
+            raise ValueError("task: t_max_s, force_limit_n and lateral_force_limit_n must be > 0")
 
 
 @dataclass(frozen=True)
@@ -146,6 +195,11 @@ class SimConfig:
     noise: NoiseConfig = field(default_factory=NoiseConfig)
     randomization: RandomizationConfig = field(default_factory=RandomizationConfig)
     task: TaskConfig = field(default_factory=TaskConfig)
+    latch: LatchConfig = field(default_factory=LatchConfig)
+
+    def __post_init__(self) -> None:
+        if self.task.success == "latched" and self.latch.detent_force_n <= 0:
+            raise ValueError("task: success = 'latched' needs a latch (latch.detent_force_n > 0)")
 
     @property
     def substeps_per_tick(self) -> int:
@@ -158,5 +212,34 @@ class SimConfig:
         return round(self.controller.controller_rate_hz / self.controller.policy_rate_hz)
 
 
-def load_sim_config(path: str | Path) -> SimConfig:
-    return dataclass_from_dict(SimConfig, read_toml(path), str(path))
+# A settings file's table for the scripted demonstrator (``scripted:PROFILE``); the simulator's settings skip it.
+DEMONSTRATOR_TABLE = "scripted"
+
+
+def shipped_profile_names() -> list[str]:
+    """Names of the settings files that ship with the package (``cdp_sim/profiles/NAME.toml``)."""
+    return sorted(_shipped_profiles())
+
+
+def _shipped_profiles() -> dict[str, Path]:
+    folder = resources.files("cdp_sim") / "profiles"
+    return {p.name.removesuffix(".toml"): Path(str(p)) for p in folder.iterdir() if p.name.endswith(".toml")}
+
+
+def read_settings_file(name_or_path: str | Path) -> tuple[Path, dict]:
+    """The path and tables of a settings file, or of a shipped profile by its name (``v2``). A path ending in
+    ``.toml`` or naming an existing file is read as a file; a name is never joined to a folder."""
+    path = Path(name_or_path)
+    if not str(name_or_path).endswith(".toml") and not path.exists():
+        shipped = _shipped_profiles()
+        if str(name_or_path) not in shipped:
+            raise ConfigError(str(name_or_path), f"no such settings file or shipped profile (profiles: "
+                                                 f"{', '.join(sorted(shipped))}; or a path ending in .toml)")
+        path = shipped[str(name_or_path)]
+    return path, read_toml(path)
+
+
+def load_sim_config(name_or_path: str | Path) -> SimConfig:
+    path, tables = read_settings_file(name_or_path)
+    tables = {name: table for name, table in tables.items() if name != DEMONSTRATOR_TABLE}
+    return dataclass_from_dict(SimConfig, tables, str(path))

@@ -1,9 +1,10 @@
 """The paper's scripted demonstrator: approach → alignment → insertion, switched by force thresholds.
 
 It sees the same observation a policy does, plus the privileged aligned pose (x*, y*) and mated
-height from ``info["privileged"]`` — the "known errors" the paper's data collection relies on, kept
-current where the plug slips in hand — and emits the same (dx, dy, dz) increments a policy would,
-with the phase it is in.
+height from ``info["privileged"]`` — the "known errors" the paper's data collection relies on, by
+default kept current where the plug slips in hand (``follow_in_hand_slip``, a departure from the paper
+that the v2 profile turns off) — and emits the same (dx, dy, dz) increments a policy would, with the
+phase it is in.
 
 With ``perturbation_std_m`` > 0 it collects DART-style demonstrations (Laskey et al., 2017): the
 increment sent to the robot carries lateral Gaussian noise, while the recorded action stays the
@@ -19,8 +20,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from cdp_sim.config import ControllerConfig
-from cdp_sim.tomlconfig import dataclass_from_dict, table_digest
+from cdp_sim.config import DEMONSTRATOR_TABLE, ControllerConfig, read_settings_file
+from cdp_sim.tomlconfig import dataclass_from_dict, dataclass_to_dict, table_digest
 
 PHASES = ("approach", "alignment", "insertion")
 
@@ -51,6 +52,13 @@ class DemonstratorConfig:
     # walls now hold the tip, and centring it only keeps the plug tilted, which wedges it (a jam a policy
     # gets into and the demonstrator's own path seldom does). 0: never.
     upright_in_socket_m: float = 0.0
+    # Keep x* and the mated height current where the plug slips in hand: privileged, as the paper's demonstrator
+    # knows only the socket pose for the grasp it holds at the start. false: both stay as they were at reset.
+    follow_in_hand_slip: bool = True
+    # x* for the grasp as it holds at the start, in-hand tilt included: the hand pose a teacher records by putting
+    # this plug's tip over the socket. false: the upright plug's aligned pose (v1), which leaves a tilted grasp's tip
+    # beside a narrow chamfer.
+    align_grasped_tip: bool = False
 
     def __post_init__(self) -> None:
         if self.perturbation_std_m < 0 or self.upright_in_socket_m < 0:
@@ -81,6 +89,7 @@ class ScriptedDemonstrator:
         self.dt_s = 1.0 / controller.policy_rate_hz
         self.phase = PHASES[0]
         self._aligned_xy = np.zeros(2)
+        self._grasped_shift_xy = np.zeros(2)
         self._tip_error_xy = np.zeros(2)
         self._tip_depth_m = 0.0
         self._mated_z = 0.0
@@ -89,14 +98,19 @@ class ScriptedDemonstrator:
     def reset(self, obs: dict, info: dict) -> None:
         self.phase = "approach"
         self._noise = np.random.default_rng([int(info.get("seed") or 0), 7919])  # the same seed, the same episode
-        self._read_privileged(info)
+        self._read_privileged(info, at_reset=True)
 
-    def _read_privileged(self, info: dict) -> None:
+    def _read_privileged(self, info: dict, at_reset: bool = False) -> None:
         privileged = info["privileged"]
-        self._aligned_xy = np.asarray(privileged["aligned_tcp_xy_m"], dtype=float)
+        upright_xy = np.asarray(privileged["aligned_tcp_xy_m"], dtype=float)
+        if at_reset:
+            grasped_xy = np.subtract(privileged["socket_xy_m"], privileged["plug_in_gripper_m"][:2])
+            self._grasped_shift_xy = grasped_xy - upright_xy if self.cfg.align_grasped_tip else np.zeros(2)
+        if at_reset or self.cfg.follow_in_hand_slip:
+            self._aligned_xy = upright_xy + self._grasped_shift_xy
+            self._mated_z = float(privileged["mated_tcp_z_m"])
         self._tip_error_xy = np.subtract(privileged["plug_tip_m"][:2], privileged["socket_xy_m"])
         self._tip_depth_m = -float(privileged["plug_tip_m"][2])  # the socket face is at z = 0
-        self._mated_z = float(privileged["mated_tcp_z_m"])
 
     def _filtered_fz(self, obs: dict, info: dict) -> float:
         if "wrench_samples" not in info:  # the first step: only the reset observation
@@ -146,17 +160,22 @@ class ScriptedDemonstrator:
 
 
 def make_scripted_controller(env, argument: str | None) -> ScriptedDemonstrator:
-    """Controller factory registered as ``scripted`` (see ``cdp_data.controllers``). The argument,
-    if any, overrides ``DemonstratorConfig`` fields with JSON values:
-    ``scripted:perturbation_std_m=0.0003,align_actual_tip=true``."""
-    overrides = {}
-    for item in filter(None, (argument or "").split(",")):
+    """Controller factory registered as ``scripted`` (see ``cdp_data.controllers``). The argument, if any, is a
+    settings profile or file whose ``[scripted]`` table gives the settings (``scripted:v2``), then overrides of
+    ``DemonstratorConfig`` fields with JSON values: ``scripted:v2,perturbation_std_m=0.0003,align_actual_tip=true``."""
+    items = list(filter(None, (argument or "").split(",")))
+    settings = {}
+    if items and "=" not in items[0]:
+        path, tables = read_settings_file(items.pop(0))
+        settings = dataclass_to_dict(dataclass_from_dict(DemonstratorConfig, tables.get(DEMONSTRATOR_TABLE, {}),
+                                                         str(path), prefix=f"{DEMONSTRATOR_TABLE}."))
+    for item in items:
         name, sep, value = item.partition("=")
         if not sep:
-            raise ValueError(f"expected FIELD=VALUE, got '{item}'")
+            raise ValueError(f"expected FIELD=VALUE, got '{item}' (a settings profile may only come first)")
         try:
-            overrides[name] = json.loads(value)
+            settings[name] = json.loads(value)
         except json.JSONDecodeError:
             raise ValueError(f"'{name}' needs a JSON value (a number, true or false), got '{value}'") from None
     return ScriptedDemonstrator(env.cfg.controller,
-                                dataclass_from_dict(DemonstratorConfig, overrides, "scripted controller"))
+                                dataclass_from_dict(DemonstratorConfig, settings, "scripted controller"))

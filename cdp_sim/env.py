@@ -21,10 +21,11 @@ import numpy as np
 from cdp_sim.config import SimConfig
 from cdp_sim.connectors import ConnectorSpec, load_connector
 from cdp_sim.controller import HybridController
+from cdp_sim.latch import Latch
 from cdp_sim.scene import build_scene_xml, scene_layout
 from cdp_sim.sensors import TACTILE_FINGERS, ForceTorqueSensor, TactilePad, WristCamera
 
-TERMINATION_REASONS = ("success", "safety_xy", "force_limit", "timeout")
+TERMINATION_REASONS = ("success", "safety_xy", "force_limit", "lateral_force_limit", "timeout")
 
 
 @dataclass(frozen=True)
@@ -38,9 +39,17 @@ class EpisodeDraw:
     light_scale: float
     colour_shift: tuple[float, float, float]
     housing_brightness: float = 1.0
+    grip_force_scale: float = 1.0  # grip force over the nominal one
+    bench_brightness: float = 1.0
 
     def as_dict(self) -> dict:
         return dataclasses.asdict(self)
+
+
+def _drawn_if_ranged(rng: np.random.Generator, bounds: tuple[float, float]) -> float:
+    """A value in [low, high], drawn only where the range is one."""
+    low, high = bounds
+    return float(rng.uniform(low, high)) if high > low else low
 
 
 class InsertionEnv(gym.Env):
@@ -68,16 +77,22 @@ class InsertionEnv(gym.Env):
         self._nominal_plug_pos = m.body_pos[self._ids["plug"]].copy()
         self._nominal_light = m.light_diffuse.copy()
         self._nominal_rgba = m.geom_rgba.copy()
+        self._bench_material = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_MATERIAL, "bench")
+        self._nominal_bench_rgba = m.mat_rgba[self._bench_material].copy()
         self._jittered_geoms = np.flatnonzero(np.isin(m.geom_bodyid, [self._ids["socket"], self._ids["plug"]]))
         self._carriage_origin = m.body_pos[self._ids["carriage"]].copy()
-
         self._pad_sites = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, f"pad_{side}") for side in TACTILE_FINGERS]
+        self._nominal_pad_pos = m.site_pos[self._pad_sites].copy()
+        self._slip_dofs = [m.jnt_dofadr[j] for j in slip_joints if j >= 0]
+        self._nominal_slip_force = m.dof_frictionloss[self._slip_dofs].copy()
 
         self.camera = WristCamera(m, self.cfg.camera, self.cfg.noise.camera_std)
         self.pads = {side: TactilePad(m, f"pad_{side}", self.cfg.tactile, self.cfg.noise.tactile_std, pattern_seed=i)
                      for i, side in enumerate(TACTILE_FINGERS)}
         self.ft = ForceTorqueSensor(m, self.cfg.noise, self.cfg.noise.ft_cutoff_hz)
         self.controller = HybridController(self.cfg.controller, self._carriage_origin)
+        self.latch = Latch(self.cfg.latch, self.layout.mating_depth_m, self.layout.pin_engagement_depth_m,
+                           self.spec_connector.pin_count)
         self.observation_space = self._make_observation_space()
         a = self.cfg.controller.max_increment_m
         self.action_space = gym.spaces.Box(-a, a, shape=(3,), dtype=np.float32)
@@ -103,7 +118,6 @@ class InsertionEnv(gym.Env):
     # ----------------------------------------------------------------- episode setup
     def _draw_episode(self, rng: np.random.Generator) -> EpisodeDraw:
         r = self.cfg.randomization
-        low, high = r.housing_brightness
         return EpisodeDraw(
             socket_offset_m=tuple(rng.uniform(-r.socket_offset_xy_m, r.socket_offset_xy_m, 2).tolist()),
             grasp_across_m=float(rng.uniform(-r.grasp_offset_across_m, r.grasp_offset_across_m)),
@@ -112,7 +126,9 @@ class InsertionEnv(gym.Env):
             light_scale=float(1.0 + rng.uniform(-r.light_jitter, r.light_jitter)),
             colour_shift=tuple(rng.uniform(-r.colour_jitter, r.colour_jitter, 3).tolist()),
             # Drawn last and only when randomized, so that the other draws and the noise keep their seeds.
-            housing_brightness=float(rng.uniform(low, high)) if high > low else low,
+            housing_brightness=_drawn_if_ranged(rng, r.housing_brightness),
+            grip_force_scale=_drawn_if_ranged(rng, r.grip_force_scale),
+            bench_brightness=_drawn_if_ranged(rng, r.bench_brightness),
         )
 
     def _apply_draw(self, draw: EpisodeDraw) -> None:
@@ -120,8 +136,14 @@ class InsertionEnv(gym.Env):
         m.body_pos[self._ids["socket"]] = [*draw.socket_offset_m, 0.0]
         m.body_pos[self._ids["plug"]] = self._nominal_plug_pos + [draw.grasp_across_m, 0.0, draw.grasp_along_m]
         m.qpos_spring[self._tilt_qadr] = draw.grasp_tilt_rad
+        # A firmer grip presses the housing deeper into both gels and holds it against more force.
+        squeeze_m = self.cfg.tactile.squeeze_m
+        m.site_pos[self._pad_sites] = self._nominal_pad_pos
+        m.site_pos[self._pad_sites, 1] -= np.sign(self._nominal_pad_pos[:, 1]) * squeeze_m * (draw.grip_force_scale - 1)
+        m.dof_frictionloss[self._slip_dofs] = self._nominal_slip_force * draw.grip_force_scale
         m.light_diffuse[:] = np.clip(self._nominal_light * draw.light_scale, 0, 1)
         m.geom_rgba[:] = self._nominal_rgba
+        m.mat_rgba[self._bench_material, :3] = np.clip(self._nominal_bench_rgba[:3] * draw.bench_brightness, 0, 1)
         m.geom_rgba[self._jittered_geoms, :3] = np.clip(
             self._nominal_rgba[self._jittered_geoms, :3] * draw.housing_brightness + np.array(draw.colour_shift), 0, 1)
 
@@ -143,14 +165,15 @@ class InsertionEnv(gym.Env):
 
         self._max_penetration_m = 0.0
         self._max_wall_penetration_m = 0.0
+        self.latch.reset()
         settle_ticks = max(int(round(self.cfg.task.settle_s * self.cfg.controller.controller_rate_hz)), 2)
         raw = np.array([self._advance_tick() for _ in range(settle_ticks)])
         self.ft.tare(self.ft.measure(raw[settle_ticks // 2:], rng))
         self._time_s = 0.0
         obs = self._observe(self.ft.measure(raw[-1], rng))
-        info = {"time_s": 0.0, "success": False, "termination_reason": None, "seed": seed, "draw": self.draw.as_dict(),
-                "privileged": dict(self._privileged), "connector": self.spec_connector.name,
-                "sensor_frames": self.sensor_frames()}
+        info = {"time_s": 0.0, "success": False, "termination_reason": None, "latched": False, "seed": seed,
+                "draw": self.draw.as_dict(), "privileged": dict(self._privileged),
+                "connector": self.spec_connector.name, "sensor_frames": self.sensor_frames()}
         return obs, info
 
     def sensor_frames(self) -> dict[str, dict]:
@@ -240,14 +263,14 @@ class InsertionEnv(gym.Env):
         success = reason == "success"
         info = {
             "time_s": self._time_s, "success": success, "termination_reason": reason,
-            "applied_action": applied.astype(np.float32),
+            "latched": self.latch.latched, "applied_action": applied.astype(np.float32),
             "sample_times_s": times, "wrench_samples": wrench.astype(np.float32),
             "tcp_samples": tcp_measured.astype(np.float32),
             "privileged": {**self._privileged, "max_penetration_m": self._max_penetration_m,
                            "max_wall_penetration_m": self._max_wall_penetration_m,
                            "slip_m": self._slip_m()[[0, 2]].tolist()},
         }
-        terminated = reason in ("success", "safety_xy", "force_limit")
+        terminated = reason is not None and reason != "timeout"
         truncated = reason == "timeout"
         return obs, float(success), terminated, truncated, info
 
@@ -255,7 +278,10 @@ class InsertionEnv(gym.Env):
         """One controller tick of physics; returns the F/T's filtered, noise-free wrench."""
         m, d, substeps = self.model, self.data, self.cfg.substeps_per_tick
         total = np.zeros(6)
+        plug = self._ids["plug"]
         for _ in range(substeps):
+            if self.latch.enabled:
+                d.xfrc_applied[plug, 2] = self.latch.force_up_n(-float(d.xpos[plug, 2]))
             mujoco.mj_step(m, d)
             total += self.ft.instantaneous(d)
             if d.ncon:
@@ -265,25 +291,35 @@ class InsertionEnv(gym.Env):
     def _track_penetration(self) -> None:
         """Deepest plug–socket penetration so far, overall and into side walls (normal within 60° of
         horizontal: the contacts through which a too-soft model would let a misaligned plug in)."""
-        contacts = self.data.contact
-        depth = -contacts.dist[:self.data.ncon]
-        self._max_penetration_m = max(self._max_penetration_m, float(depth.max()))
-        lateral = np.abs(contacts.frame[:self.data.ncon, 2]) < 0.5
+        contacts, n = self.data.contact, self.data.ncon
+        dist = contacts.dist[:n]
+        deepest = -float(dist.min())
+        self._max_penetration_m = max(self._max_penetration_m, deepest)
+        if deepest <= self._max_wall_penetration_m:  # no wall contact can be deeper: skip, as this runs every step
+            return
+        lateral = np.abs(contacts.frame[:n, 2]) < 0.5
         if lateral.any():
-            self._max_wall_penetration_m = max(self._max_wall_penetration_m, float(depth[lateral].max()))
+            self._max_wall_penetration_m = max(self._max_wall_penetration_m, -float(dist[lateral].min()))
 
     def _termination(self, raw_wrench: np.ndarray, tcp: np.ndarray) -> str | None:
         task = self.cfg.task
         tip = self.data.xpos[self._ids["plug"]]
         socket_xy = self._privileged["socket_xy_m"]
         in_socket = abs(tip[0] - socket_xy[0]) < 1e-3 and abs(tip[1] - socket_xy[1]) < 1e-3
-        if in_socket and tip[2] <= -self.layout.mating_depth_m + task.success_depth_margin_m:
+        if task.success == "latched":
+            mated = self.latch.latched
+        else:
+            mated = tip[2] <= -self.layout.mating_depth_m + task.success_depth_margin_m
+        if in_socket and mated:
             return "success"
         aligned = self._privileged["aligned_tcp_xy_m"]
         if abs(tcp[0] - aligned[0]) > task.safety_xy_m or abs(tcp[1] - aligned[1]) > task.safety_xy_m:
             return "safety_xy"
-        if abs(raw_wrench[2] + self.ft.bias[2] - self.ft.offset[2]) > task.force_limit_n:
+        true_wrench = raw_wrench + self.ft.bias - self.ft.offset  # tared, without the noise
+        if abs(true_wrench[2]) > task.force_limit_n:
             return "force_limit"
+        if np.hypot(true_wrench[0], true_wrench[1]) > task.lateral_force_limit_n:
+            return "lateral_force_limit"
         return None
 
     def _observe(self, wrench: np.ndarray, tcp_measured: np.ndarray | None = None) -> dict:

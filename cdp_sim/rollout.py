@@ -38,6 +38,8 @@ class EpisodeResult:
     max_penetration_m: float = 0.0
     max_wall_penetration_m: float = 0.0
     peak_fz_n: float = 0.0
+    peak_lateral_force_n: float = 0.0  # |(Fx, Fy)| as the F/T read it
+    latched: bool = False  # the connector's latch clicked in (only where the simulator models one)
 
 
 @dataclass
@@ -68,7 +70,7 @@ def run_episode(env: InsertionEnv, controller: EpisodeController, seed: int,
     controller.reset(obs, info)
     for observer in observers:
         observer.on_reset(obs, info)
-    phases, steps, peak = [], 0, 0.0
+    phases, steps, peak, peak_lateral = [], 0, 0.0, 0.0
     next_info = info
     while True:
         decision = controller.act(obs, info)
@@ -79,7 +81,9 @@ def run_episode(env: InsertionEnv, controller: EpisodeController, seed: int,
         for observer in observers:
             observer.on_step(step)
         phases.append(decision.phase)
-        peak = max(peak, float(np.abs(next_info["wrench_samples"][:, 2]).max()))
+        samples = next_info["wrench_samples"]
+        peak = max(peak, float(np.abs(samples[:, 2]).max()))
+        peak_lateral = max(peak_lateral, float(np.hypot(samples[:, 0], samples[:, 1]).max()))
         steps += 1
         obs, info = next_obs, next_info
         if terminated or truncated:
@@ -89,4 +93,5 @@ def run_episode(env: InsertionEnv, controller: EpisodeController, seed: int,
         termination_reason=str(next_info["termination_reason"]), duration_s=float(next_info["time_s"]),
         steps=steps, wall_s=time.perf_counter() - start, phases=phases,
         max_penetration_m=float(next_info["privileged"]["max_penetration_m"]),
-        max_wall_penetration_m=float(next_info["privileged"]["max_wall_penetration_m"]), peak_fz_n=peak)
+        max_wall_penetration_m=float(next_info["privileged"]["max_wall_penetration_m"]), peak_fz_n=peak,
+        peak_lateral_force_n=peak_lateral, latched=bool(next_info.get("latched", False)))

@@ -5,7 +5,8 @@ Frames: z = 0 is the socket mouth, z up. The tool centre point (TCP) is the orig
 The ``ft`` site sits where the gripper meets the carriage (the robot flange). The plug hangs in the
 gripper on a hinge about the pad normal (y), the one rotation a parallel grasp does not pin, and on
 two slides along the pads (x, z) for the gels' shear, so contact tilts and shifts it in hand —
-visible to the tactile pads (and their markers) and the wrist F/T.
+visible to the tactile pads (and their markers) and the wrist F/T. Where configured (v2), slides for
+slip over the gels, hinges for roll (x) and yaw (z) and a slide across the pads (y) join them.
 """
 
 from __future__ import annotations
@@ -27,8 +28,10 @@ PLUG_BITS = 'contype="2" conaffinity="1"'
 VISUAL_BITS = 'contype="0" conaffinity="0"'
 
 FLOOR_GAP_M = 0.5 * MM  # socket floor sits this far below full mating depth
+PIN_LENGTH_OF_MATING = 0.6  # the socket's pins stand this fraction of the mating depth
 PLUG_MASS_KG = 0.005
 GRIPPER_MASS_KG = 0.3
+CARRIER_MASS_KG = 1e-4  # the slipping housing's frame, where the plug needs more than six dofs in hand
 TILT_DAMPING_NMS_PER_RAD = 0.02
 # Raises the tilt joint's effective inertia so a stiff (2 Nm/rad) grasp on a 5 g plug stays stable at dt = 1 ms.
 TILT_ARMATURE_KG_M2 = 5e-5
@@ -52,6 +55,7 @@ class SceneLayout:
     tip_in_gripper_m: tuple[float, float, float]  # plug tip (bottom centre) at zero grasp offset
     start_tcp_z_m: float  # TCP height at reset, nominal grasp
     mating_depth_m: float
+    pin_engagement_depth_m: float  # tip depth below the socket mouth at which the plug meets the pins
 
 
 def scene_layout(spec: ConnectorSpec, cfg: SimConfig) -> SceneLayout:
@@ -65,6 +69,7 @@ def scene_layout(spec: ConnectorSpec, cfg: SimConfig) -> SceneLayout:
         tip_in_gripper_m=(0.0, 0.0, tip_z),
         start_tcp_z_m=cfg.task.start_height_m - tip_z,
         mating_depth_m=spec.mating_depth_mm * MM,
+        pin_engagement_depth_m=(1 - PIN_LENGTH_OF_MATING) * spec.mating_depth_mm * MM + FLOOR_GAP_M,
     )
 
 
@@ -113,7 +118,7 @@ class _SocketBuilder:
                                s.socket_rgba, SOCKET_BITS, 0, "socket"))
         base_half = (outer_x + 2 * MM, outer_y + 2 * MM, 2 * MM)
         self.geoms.append(_box("socket_base", (0, 0, -self.depth - 5 * MM), base_half, s.socket_rgba, VISUAL_BITS, 0))
-        pin_len = 0.6 * s.mating_depth_mm * MM
+        pin_len = PIN_LENGTH_OF_MATING * s.mating_depth_mm * MM
         for r in range(s.pin_rows):
             for col in range(s.pin_cols):
                 px = (col - (s.pin_cols - 1) / 2) * s.pin_pitch_mm * MM
@@ -193,19 +198,43 @@ def _plug_geoms(spec: ConnectorSpec) -> list[str]:
     return geoms
 
 
-def _pad_slide_joints(cfg: SimConfig) -> str:
-    """Slides along the pad surface (x, z): the gels' elastic shear (none for a rigid grasp) and, in series,
-    the housing slipping over the gels (dry friction, only where the grasp can slip)."""
-    k, slip = cfg.physics.grasp_shear_stiffness_n_per_m, cfg.physics.grasp_slip_force_n
-    joints = []
-    if np.isfinite(k):
-        damping = 2 * SHEAR_DAMPING_RATIO * np.sqrt(k * (PLUG_MASS_KG + SHEAR_ARMATURE_KG))
-        joints += [f'<joint name="plug_shear_{axis}" type="slide" axis="{vec}" stiffness="{k:.6g}" '
-                   f'damping="{damping:.6g}" armature="{SHEAR_ARMATURE_KG}"/>' for axis, vec in PAD_AXES]
-    if np.isfinite(slip):
-        joints += [f'<joint name="plug_slip_{axis}" type="slide" axis="{vec}" frictionloss="{slip:.6g}" '
+def _shear_joints(cfg: SimConfig) -> str:
+    """Slides along the pad surface (x, z): the gels' elastic shear (none for a rigid grasp)."""
+    k = cfg.physics.grasp_shear_stiffness_n_per_m
+    if not np.isfinite(k):
+        return ""
+    damping = 2 * SHEAR_DAMPING_RATIO * np.sqrt(k * (PLUG_MASS_KG + SHEAR_ARMATURE_KG))
+    return "".join(f'<joint name="plug_shear_{axis}" type="slide" axis="{vec}" stiffness="{k:.6g}" '
+                   f'damping="{damping:.6g}" armature="{SHEAR_ARMATURE_KG}"/>' for axis, vec in PAD_AXES)
+
+
+def _slip_joints(cfg: SimConfig) -> str:
+    """Slides along the pad surface in series with the shear: the housing slipping over the gels (dry friction,
+    only where the grasp can slip)."""
+    slip = cfg.physics.grasp_slip_force_n
+    if not np.isfinite(slip):
+        return ""
+    return "".join(f'<joint name="plug_slip_{axis}" type="slide" axis="{vec}" frictionloss="{slip:.6g}" '
                    f'armature="{SHEAR_ARMATURE_KG}" '
-                   f'solreffriction="{SLIP_SOLREF}" solimpfriction="{SLIP_SOLIMP}"/>' for axis, vec in PAD_AXES]
+                   f'solreffriction="{SLIP_SOLREF}" solimpfriction="{SLIP_SOLIMP}"/>' for axis, vec in PAD_AXES)
+
+
+def _gel_compliance_joints(cfg: SimConfig, tcp_in_plug_z_m: float) -> str:
+    """Roll (about x, through the TCP), yaw (about the plug's axis) and the shift across the pads (y) that
+    the gels allow where they are configured finitely stiff; none in v1, where the grasp pins them."""
+    p = cfg.physics
+    joints = []
+    if np.isfinite(p.grasp_normal_stiffness_n_per_m):
+        k = p.grasp_normal_stiffness_n_per_m
+        damping = 2 * SHEAR_DAMPING_RATIO * np.sqrt(k * (PLUG_MASS_KG + SHEAR_ARMATURE_KG))
+        joints.append(f'<joint name="plug_compress_y" type="slide" axis="0 1 0" stiffness="{k:.6g}" '
+                      f'damping="{damping:.6g}" armature="{SHEAR_ARMATURE_KG}"/>')
+    for name, axis, pos_z, k in (("roll", "1 0 0", tcp_in_plug_z_m, p.grasp_roll_stiffness_nm_per_rad),
+                                 ("yaw", "0 0 1", 0.0, p.grasp_yaw_stiffness_nm_per_rad)):
+        if np.isfinite(k):
+            joints.append(f'<joint name="plug_{name}" type="hinge" axis="{axis}" pos="0 0 {pos_z:.6g}" '
+                          f'stiffness="{k:.6g}" damping="{TILT_DAMPING_NMS_PER_RAD}" '
+                          f'armature="{TILT_ARMATURE_KG_M2}"/>')
     return "".join(joints)
 
 
@@ -246,20 +275,31 @@ def _gripper_xml(spec: ConnectorSpec, cfg: SimConfig, layout: SceneLayout) -> st
                  f'fovy="{cfg.camera.fovy_deg:.6g}"/>')
     parts.append(_box("camera_body", cam_pos + np.array([-4 * MM, -2 * MM, 4 * MM]), (4 * MM, 6 * MM, 3 * MM), black,
                       VISUAL_BITS, 2))
-    plug = "\n          ".join(_plug_geoms(spec))
+    plug_xml = "\n          ".join(_plug_geoms(spec))
+    compliance, slip = _gel_compliance_joints(cfg, -tip[2]), _slip_joints(cfg)
+    # MuJoCo allows six dofs per body: with all of them, the slip slides move a carrier body the plug hangs in.
+    carried = bool(compliance and slip)
+    joints = _shear_joints(cfg) + ("" if carried else slip)
+    plug = f"""<body name="plug" pos="{_f(*tip)}" gravcomp="1">
+          {joints}
+          <joint name="plug_tilt" type="hinge" axis="0 1 0" pos="0 0 {-tip[2]:.6g}"
+                 stiffness="{cfg.physics.grasp_tilt_stiffness_nm_per_rad:.6g}" damping="{TILT_DAMPING_NMS_PER_RAD}"
+                 armature="{TILT_ARMATURE_KG_M2}"/>{compliance}
+          <inertial pos="0 0 {H / 2:.6g}" mass="{PLUG_MASS_KG}" diaginertia="2e-7 2e-7 2e-7"/>
+          {plug_xml}
+        </body>"""
+    if carried:
+        plug = f"""<body name="plug_carrier" pos="0 0 0" gravcomp="1">
+          {slip}
+          <inertial pos="0 0 0" mass="{CARRIER_MASS_KG}" diaginertia="1e-9 1e-9 1e-9"/>
+          {plug}
+        </body>"""
     return f"""
       <body name="gripper" pos="0 0 0" gravcomp="1">
         <inertial pos="0 0 {palm_z:.6g}" mass="{GRIPPER_MASS_KG}" diaginertia="2e-4 2e-4 2e-4"/>
         <site name="ft" pos="0 0 {palm_z + 10 * MM:.6g}" size="0.002" group="2"/>
         {chr(10).join('        ' + p for p in parts)}
-        <body name="plug" pos="{_f(*tip)}" gravcomp="1">
-          {_pad_slide_joints(cfg)}
-          <joint name="plug_tilt" type="hinge" axis="0 1 0" pos="0 0 {-tip[2]:.6g}"
-                 stiffness="{cfg.physics.grasp_tilt_stiffness_nm_per_rad:.6g}" damping="{TILT_DAMPING_NMS_PER_RAD}"
-                 armature="{TILT_ARMATURE_KG_M2}"/>
-          <inertial pos="0 0 {H / 2:.6g}" mass="{PLUG_MASS_KG}" diaginertia="2e-7 2e-7 2e-7"/>
-          {plug}
-        </body>
+        {plug}
       </body>"""
 
 
