@@ -1,13 +1,16 @@
-"""Policy speed at the `cpu` preset: training samples/s and chunk-inference latency for V, V+F, V+F+T.
+"""Policy speed at the `cpu` preset: training samples/s, chunk-inference and runner-call latency for V, V+F, V+F+T.
 
 Each fast path is compared with the same model run plainly in the same process:
   chunk plain:   eager fp32, autograd on, encoders re-run at every DDIM step;
   eager_fp32/_bf16: `predict_action_chunk` (inference_mode, encoders once per chunk), fp32 / bf16 autocast;
   compiled_fp32/_bf16: the same after `prepare_inference(compile=True)` (inductor, frozen weights);
-  train plain: eager fp32 fwd + bwd + AdamW at batch 64; train bf16: the forward under bf16 autocast.
+  train plain: eager fp32 fwd + bwd + AdamW at batch 64; train bf16: the forward under bf16 autocast;
+  runner: `PolicyRunner.next_increment` at batch 1 as a robot calls it (observation checks, the wrist JPEG, the
+  queue; eager fp32): the calls that plan a chunk and those that pop a queued increment.
 Synthetic inputs, random weights: this measures speed only (bf16's effect on task success is not measured).
 
     .venv/bin/python benchmarks/policy_speed.py [--json] [--threads 2] [--iters 3] [--chunk-iters 30] [--no-compile]
+        [--runner-calls 80]
 """
 
 from __future__ import annotations
@@ -19,11 +22,13 @@ import statistics
 import time
 from collections.abc import Callable
 
+import numpy as np
 import torch
 
 from cdp_data.modalities import MODALITY_SETS
 from cdp_train.configuration import PolicyConfig
 from cdp_train.modeling import DiffusionPolicy, make_optimizer
+from cdp_train.runner import PolicyRunner
 
 STATS = {"action": {"min": [-1e-3] * 3, "max": [1e-3] * 3},
          "observation.wrench": {"mean": [0.0] * 6, "std": [2.0] * 6}}
@@ -82,6 +87,26 @@ def bench_chunk(policy: DiffusionPolicy, iters: int, compile: bool) -> dict[str,
     return out
 
 
+def bench_runner(policy: DiffusionPolicy, calls: int) -> dict[str, float]:
+    """Median ms of the `next_increment` calls that plan a chunk and of those that pop a queued increment."""
+    runner = PolicyRunner(policy)
+    rng = np.random.default_rng(0)
+    observation = {key: rng.integers(0, 256, field.shape, dtype=np.uint8) if field.is_image
+                   else rng.normal(size=field.shape) for key, field in runner.observation_fields.items()}
+    runner.reset(seed=0)
+    for _ in range(runner.action_steps):
+        runner.next_increment(observation)
+    times: dict[bool, list[float]] = {True: [], False: []}
+    for _ in range(calls):
+        plans = runner.queued_increments == 0
+        t0 = time.perf_counter()
+        runner.next_increment(observation)
+        times[plans].append(time.perf_counter() - t0)
+    return {"plans_chunk": 1e3 * statistics.median(times[True]),
+            "pops_queued": 1e3 * statistics.median(times[False]) if times[False] else float("nan"),
+            "mean": 1e3 * statistics.mean(times[True] + times[False])}
+
+
 def bench_train(policy: DiffusionPolicy, iters: int, batch_size: int) -> dict[str, float]:
     batch = synthetic_batch(policy.config, batch_size)
     opt = make_optimizer(policy, policy.config)
@@ -109,18 +134,21 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=2, help="torch intra-op threads (default 2)")
     ap.add_argument("--iters", type=int, default=3, help="timed training iterations after 1 warm-up (default 3)")
     ap.add_argument("--chunk-iters", type=int, default=30, help="timed chunk inferences (default 30)")
+    ap.add_argument("--runner-calls", type=int, default=80,
+                    help="timed runner calls after one chunk's warm-up (default 80: 10 chunks of 8)")
     ap.add_argument("--batch-size", type=int, default=64)
     ap.add_argument("--skip-train", action="store_true", help="chunk latency only")
     ap.add_argument("--no-compile", action="store_true", help="skip the torch.compile paths (~40 s per model)")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
 
-    chunk, train = {}, {}
+    chunk, runner, train = {}, {}, {}
     for modality_set in MODALITY_SETS.values():
         torch.manual_seed(0)
         cfg = PolicyConfig.preset("cpu", modalities=frozenset(modality_set.modalities))
         policy = DiffusionPolicy(cfg, STATS).eval()
         chunk[cfg.modality_label] = bench_chunk(policy, args.chunk_iters, not args.no_compile)
+        runner[cfg.modality_label] = bench_runner(policy, args.runner_calls)
         if not args.skip_train:
             train[cfg.modality_label] = bench_train(policy, args.iters, args.batch_size)
 
@@ -136,6 +164,8 @@ def main() -> None:
         "chunk_speedup": {k: round(v["plain"]["ms"] / v[fastest(v)]["ms"], 2) for k, v in chunk.items()},
         "chunk_by_path": {k: {p: {m: round(x, 4 if m == "max_action_diff" else 2) for m, x in d.items()}
                               for p, d in v.items()} for k, v in chunk.items()},
+        "runner_call_ms": {k: {m: round(x, 2) for m, x in v.items()} for k, v in runner.items()},
+        "runner_action_steps": PolicyConfig.preset("cpu").n_action_steps,
     }
     if train:
         result |= {
@@ -159,6 +189,10 @@ def main() -> None:
         print(f"{label:22s}" + "".join(f"{d['ms']:11.2f} ({plain_ms / d['ms']:4.2f}x)  " for d in paths.values()))
     print(f"{'max |action - plain|':22s}" + "".join(
         f"{d['max_action_diff']:21.4f}" for d in next(reversed(chunk.values())).values()) + "  (normalised, [-1, 1])")
+    steps = result["runner_action_steps"]
+    print(f"{'runner call ms':22s}{'plans a chunk':>21s}{'pops a queued one':>21s}{f'mean, {steps} per chunk':>21s}")
+    for label, r in runner.items():
+        print(f"{label:22s}{r['plans_chunk']:21.2f}{r['pops_queued']:21.2f}{r['mean']:21.2f}")
     if train:
         print(f"{'train samples/s':22s}{'plain fp32':>21s}{'bf16 autocast':>21s}{'10 ep x 30k, min':>21s}")
         for label, t in train.items():

@@ -18,7 +18,7 @@ from cdp_sim.config import POLICY_RATE_HZ, SimConfig
 from cdp_sim.sensors import TACTILE_FINGERS
 from cdp_train.configuration import PolicyConfig
 from cdp_train.modeling import DiffusionPolicy
-from cdp_train.runner import PolicyController
+from cdp_train.runner import PolicyRunner
 from cdp_train.study import protocol
 
 
@@ -74,15 +74,15 @@ def test_the_tactile_fingers_are_the_sensors_and_a_policy_reads_those_of_its_con
                           force_mlp_dims=(16,), unet_down_dims=(16, 32), unet_n_groups=4, diffusion_step_embed_dim=16)
     stats = {"action": {"min": [-1e-3] * 3, "max": [1e-3] * 3},
              "observation.wrench": {"mean": [0.0] * 6, "std": [1.0] * 6}}
-    controller = PolicyController(DiffusionPolicy(config, stats))
+    runner = PolicyRunner(DiffusionPolicy(config, stats))
     rng = np.random.default_rng(0)
     obs = {"wrist_rgb": rng.integers(0, 255, (20, 20, 3), dtype=np.uint8),
            "tactile_left": rng.integers(0, 255, (16, 16, 3), dtype=np.uint8),
            "wrench": np.zeros(6), "tcp_pos": np.zeros(3), "target_pos": np.zeros(3)}  # a one-pad gripper
-    controller.reset(obs, {"seed": 0})
-    assert controller.act(obs, {}).action.shape == (3,)
-    assert set(controller.observation_batch()) >= {"observation.images.tactile_left",
-                                                   "observation.images.tactile_left_reference"}
+    runner.reset(seed=0)
+    assert runner.next_increment(obs).shape == (3,)
+    assert set(runner.observation_batch()) >= {"observation.images.tactile_left",
+                                               "observation.images.tactile_left_reference"}
 
 
 @pytest.mark.parametrize("text", ["scripted", "scripted:perturbation_std_m=0.0003,align_actual_tip=true",

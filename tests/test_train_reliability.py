@@ -312,7 +312,7 @@ def test_zeroing_an_input_the_policy_does_not_read_is_an_error(finished_run):
     with pytest.raises(ValueError, match=r"^zero=tactile: the policy in .* was trained without tactile "
                                          r"\(modalities force\), so zeroing it would change nothing"):
         make_policy_controller(None, f"{run}?zero=force,tactile")
-    assert make_policy_controller(None, f"{run}?zero=force").zeroed == {"force"}
+    assert make_policy_controller(None, f"{run}?zero=force").runner.zeroed == {"force"}
     result = CliRunner().invoke(collect_main, ["--controller", f"policy:{run}?zero=tactile", "--episodes", "1",
                                                "--out", str(run.parent / "rollouts")])
     assert result.exit_code == 2 and "zero=tactile: the policy in" in result.output, result.output

@@ -18,7 +18,7 @@ from cdp_sim.env import InsertionEnv
 from cdp_sim.rollout import run_episode
 from cdp_train.checkpoint import load_policy, weights_digest
 from cdp_train.cli import main as train_main
-from cdp_train.runner import PolicyController
+from cdp_train.runner import PolicyDriver, PolicyRunner
 from cdp_train.train import BatchEta, TrainConfig, TrainingError, split_episodes, train
 
 TINY = (("vit_hidden_dim", 32), ("vit_num_layers", 1), ("vit_num_heads", 2), ("vit_mlp_dim", 32),
@@ -187,22 +187,22 @@ def test_runner_plans_a_chunk_every_n_action_steps_and_finishes_an_episode(datas
 
     policy.predict_action_chunk = counting
     env = InsertionEnv("te_mini_umnl_6", SimConfig())
-    result = run_episode(env, PolicyController(policy), seed=3)
+    result = run_episode(env, PolicyDriver(PolicyRunner(policy)), seed=3)
     assert result.termination_reason in ("success", "safety_xy", "force_limit", "timeout")
     assert len(calls) == -(-result.steps // policy.config.n_action_steps)
     assert calls[0]["observation.images.wrist"] == (1, 2, 3, 96, 96)
     assert calls[0]["observation.images.tactile_left_reference"] == (1, 3, 48, 48)
-    again = run_episode(env, PolicyController(load_policy(tmp_path / "run" / "checkpoint")), seed=3)
+    again = run_episode(env, PolicyDriver(PolicyRunner.load(tmp_path / "run")), seed=3)
     assert (again.steps, again.termination_reason) == (result.steps, result.termination_reason)
 
     # Options after "?": re-plan every 3 steps, with the wrench zeroed.
     from cdp_train import runner
 
     monkeypatch.setattr(runner, "load_policy", lambda directory: policy)
-    controller = runner.make_policy_controller(env, f"{tmp_path / 'run'}?zero=force&action_steps=3")
-    assert (controller.action_steps, controller.zeroed) == (3, frozenset({"force"}))
+    driver = runner.make_policy_controller(env, f"{tmp_path / 'run'}?zero=force&action_steps=3")
+    assert (driver.runner.action_steps, driver.runner.zeroed) == (3, frozenset({"force"}))
     calls.clear()
-    replanned = run_episode(env, controller, seed=3)
+    replanned = run_episode(env, driver, seed=3)
     assert len(calls) == -(-replanned.steps // 3)
     for bad in ("zero=vision", "action_steps=0", "action_steps=16", "action_steps=two", "steps=2"):
         with pytest.raises(ValueError):
