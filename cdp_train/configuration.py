@@ -162,7 +162,7 @@ class PolicyConfig:
     #   Unconditional bimodal ramps, exact (Bayes) denoiser, share on a mode: leading .90, trailing .66, linspace 0.
     # Why trailing (99, 49) and linspace (99, 0) suffer: alpha_bar(99) = 2.4e-7, so the first step's x0 estimate
     # amplifies the eps error ~2000x and 98-99 % of it is clipped to +-1; leading starts at t=50 (alpha_bar 0.48).
-    # Pinned by tests/test_policy_model.py::test_leading_ddim_spacing_samples_both_modes_in_two_steps.
+    # Pinned by tests/train/test_policy_model.py::test_leading_ddim_spacing_samples_both_modes_in_two_steps.
     timestep_spacing: str = "leading"
     prediction_type: str = "epsilon"
 

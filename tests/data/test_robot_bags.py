@@ -30,7 +30,7 @@ from cdp_data.segment import SegmentConfig, segment_episode
 from cdp_data.segment_cli import main as segment_main
 from cdp_data.topics import topic_map_from_tables
 
-DOC = Path(__file__).parents[1] / "docs" / "robot_bags.md"
+DOC = Path(__file__).parents[2] / "docs" / "robot_bags.md"
 CLIS = {"cdp-inspect": inspect_main, "cdp-segment": segment_main, "cdp-report": report_main}
 
 # The bag's known timing (s from its start) and geometry (world frame, m).

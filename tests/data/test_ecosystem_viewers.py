@@ -253,7 +253,7 @@ def test_report_links_each_rrd_with_the_command_that_opens_it(tmp_path):
 
 
 def test_viewer_streams_are_documented_in_the_topic_contract():
-    contract = (Path(__file__).parents[1] / "docs" / "topics.md").read_text()
+    contract = (Path(__file__).parents[2] / "docs" / "topics.md").read_text()
     for spec in VIEWER_STREAMS.values():
         assert f"`{spec.topic}`" in contract and f"`{spec.types[0]}`" in contract, spec.key
     for name, frame in FRAMES.items():

@@ -24,7 +24,7 @@ from cdp_train.modeling import DiffusionPolicy
 from cdp_train.runner import ObservationError, PolicyDriver, PolicyRunner
 from cdp_train.train import TrainConfig, train
 
-DOC = Path(__file__).parents[1] / "docs" / "robot_policy.md"
+DOC = Path(__file__).parents[2] / "docs" / "robot_policy.md"
 TINY = (("vit_hidden_dim", 32), ("vit_num_layers", 1), ("vit_num_heads", 2), ("vit_mlp_dim", 32),
         ("unet_down_dims", (16, 32)), ("diffusion_step_embed_dim", 16), ("tactile_width", 16),
         ("force_mlp_dims", (32,)))

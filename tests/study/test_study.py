@@ -13,9 +13,9 @@ from cdp_train.study.config import load_study
 from cdp_train.study.protocol import IN_DOMAIN, STAGES
 from cdp_train.study.runs import final_depth_mm
 from cdp_train.study.stages import Study
-from tests.test_training import TINY
+from tests.train.test_training import TINY
 
-NOTEBOOK = Path(__file__).parents[1] / "notebooks" / "study_results.ipynb"
+NOTEBOOK = Path(__file__).parents[2] / "notebooks" / "study_results.ipynb"
 
 
 def test_quick_study_runs_every_stage_resumes_and_feeds_the_notebook(tmp_path, monkeypatch):

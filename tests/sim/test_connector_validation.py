@@ -16,7 +16,7 @@ from cdp_sim.connectors import POLARIZATION_MARGIN_MM, PolarizationKey, load_con
 from cdp_sim.errors import ConfigError
 from cdp_sim.scene import build_scene_xml
 
-GOOD = (Path(__file__).parents[1] / "cdp_sim" / "connectors" / "te_mini_umnl_6.toml").read_text()
+GOOD = (Path(__file__).parents[2] / "cdp_sim" / "connectors" / "te_mini_umnl_6.toml").read_text()
 KEY = '[[keys]]\nside = "+x"\noffset_mm = 2.2\nwidth_mm = 2.0\ndepth_mm = 0.9\n'
 
 

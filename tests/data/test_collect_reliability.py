@@ -18,7 +18,7 @@ from cdp_sim.demonstrator import ScriptedDemonstrator
 from cdp_sim.env import InsertionEnv
 from cdp_sim.rollout import run_episode
 
-SHIPPED = Path(__file__).resolve().parents[1] / "cdp_sim" / "connectors"
+SHIPPED = Path(__file__).resolve().parents[2] / "cdp_sim" / "connectors"
 
 
 def _collect(*args: str):

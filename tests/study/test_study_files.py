@@ -14,7 +14,7 @@ from cdp_train.study.cli import main as study_main
 from cdp_train.study.config import STUDIES_DIR, StudyConfig, load_study, shipped_study_names
 from cdp_train.study.protocol import POLICIES
 
-REPO = Path(__file__).parents[1]
+REPO = Path(__file__).parents[2]
 SHIPPED = sorted(STUDIES_DIR.glob("*.toml"))
 
 

@@ -40,7 +40,7 @@ def _spec_file(tmp_path: Path, name: str, text: str) -> Path:
     return path
 
 
-GOOD = (Path(__file__).parents[1] / "cdp_sim" / "connectors" / "te_mini_umnl_6.toml").read_text()
+GOOD = (Path(__file__).parents[2] / "cdp_sim" / "connectors" / "te_mini_umnl_6.toml").read_text()
 
 
 def test_a_user_connector_file_loads_without_code(tmp_path):
