@@ -63,7 +63,7 @@ class Capture:
 
 def make_recorder(path: Path, demonstrator: ScriptedDemonstrator) -> EpisodeRecorder:
     description = demonstrator.describe()  # as cdp_data.collect records it
-    return EpisodeRecorder(path, controller=demonstrator.name, controller_config_hash=description["config_hash"],
+    return EpisodeRecorder(path, driver=demonstrator.name, driver_config_hash=description["config_hash"],
                            thresholds=description.get("thresholds"))
 
 

@@ -33,7 +33,7 @@ from dataclasses import dataclass
 from _table import format_table
 
 from cdp_sim.config import SimConfig, load_sim_config
-from cdp_sim.demonstrator import ScriptedDemonstrator, make_scripted_controller
+from cdp_sim.demonstrator import ScriptedDemonstrator, make_scripted_driver
 from cdp_sim.env import InsertionEnv
 from cdp_sim.rollout import run_episode
 
@@ -84,10 +84,7 @@ def bare_physics_s(env: InsertionEnv, seed: int, nstep: int) -> float:
 def measure(connector: str, episodes: int, seed: int, profile: str = "default") -> dict:
     cfg = SimConfig() if profile == "default" else load_sim_config(profile)
     env = InsertionEnv(connector, cfg)
-    if profile == "default":
-        demonstrator = ScriptedDemonstrator(cfg.controller)
-    else:
-        demonstrator = make_scripted_controller(env, profile)
+    demonstrator = ScriptedDemonstrator(cfg.controller) if profile == "default" else make_scripted_driver(env, profile)
     try:
         run_episode(env, demonstrator, seed + episodes)  # untimed warm-up: first renders, allocations
         timers = instrument(env)

@@ -20,7 +20,7 @@ from pathlib import Path
 
 from cdp_sim.config import load_sim_config
 from cdp_sim.connectors import load_connector, shipped_connector_names
-from cdp_sim.demonstrator import make_scripted_controller
+from cdp_sim.demonstrator import make_scripted_driver
 from cdp_sim.env import InsertionEnv
 from cdp_sim.rollout import run_episode
 from cdp_sim.seeds import DEVELOPMENT
@@ -56,7 +56,7 @@ def measure(connector: str, profile: str, controller: str, episodes: int, seed: 
     rows = []
     try:
         for i in range(episodes):
-            demonstrator = make_scripted_controller(env, controller)
+            demonstrator = make_scripted_driver(env, controller)
             r = run_episode(env, demonstrator, seed + i)
             rows.append({"seed": seed + i, "success": r.success, "reason": r.termination_reason, "steps": r.steps,
                          "insertion_steps": r.phases.count("insertion"), "latched": r.latched,

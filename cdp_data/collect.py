@@ -3,8 +3,8 @@
 A run directory holds ``<connector>_s<seed>.mcap`` files and ``index.json`` (rewritten atomically
 after every finished episode). Rerunning the same command skips finished episodes; an episode cut
 short by a crash is left as ``*.mcap.partial`` and is recorded again. A finished episode counts only
-if it was recorded as the rerun would record it: the same controller, connector spec, simulator
-settings and controller description (each episode's metadata and index row carry their digests).
+if it was recorded as the rerun would record it: the same driver, connector spec, simulator
+settings and driver description (each episode's metadata and index row carry their digests).
 Anything else is refused, saying what changed, so a run never mixes two setups; so are episodes of
 an older cdp-collect, which did not record all of these. One run at a time records into a directory.
 """
@@ -21,7 +21,7 @@ from multiprocessing import get_context
 from pathlib import Path
 from typing import Any
 
-from cdp_data.controllers import controller_factory
+from cdp_data.drivers import driver_factory, episode_driver
 from cdp_data.errors import EpisodeFileError
 from cdp_data.mcap_writer import EPISODE_METADATA, PARTIAL_SUFFIX
 from cdp_sim.config import SimConfig
@@ -32,14 +32,14 @@ from cdp_sim.tomlconfig import dataclass_from_dict, dataclass_to_dict, table_dig
 INDEX_NAME = "index.json"
 LOCK_NAME = ".cdp-collect.lock"
 ELSEWHERE = "record this run into another --out"
-ROW_KEYS = frozenset({"file", "connector", "seed", "controller", "success", "termination_reason", "duration_s"})
+ROW_KEYS = frozenset({"file", "connector", "seed", "driver", "success", "termination_reason", "duration_s"})
 
 
 @dataclass(frozen=True)
 class Job:
     connector: str
     seed: int
-    controller: str
+    driver: str
 
     @property
     def connector_name(self) -> str:
@@ -50,18 +50,18 @@ class Job:
         return f"{self.connector_name}_s{self.seed:06d}.mcap"
 
 
-def plan_jobs(connectors: list[str], episodes: int, seed: int, controller: str) -> list[Job]:
+def plan_jobs(connectors: list[str], episodes: int, seed: int, driver: str) -> list[Job]:
     """Episode i of every connector uses seed ``seed + i``. A connector's name is its episodes' identity
     (file names, metadata, reports), so two entries naming one connector are refused."""
     named: dict[str, str] = {}
     for connector in connectors:
-        name = Job(connector, seed, controller).connector_name
+        name = Job(connector, seed, driver).connector_name
         if name in named:
             raise ConfigError(connector, f"names connector '{name}' too (as does {named[name]}), so their "
                                          f"episodes would share file names; list a connector once, or give a "
                                          f"variant its own name (its file's and its 'name' field)")
         named[name] = connector
-    return [Job(c, seed + i, controller) for c in connectors for i in range(episodes)]
+    return [Job(c, seed + i, driver) for c in connectors for i in range(episodes)]
 
 
 def sim_config_hash(cfg: SimConfig) -> str:
@@ -72,8 +72,8 @@ def connector_digest(spec: ConnectorSpec) -> str:
     return table_digest(dataclass_to_dict(spec))
 
 
-def controller_digest(description: dict) -> str:
-    """The digest of everything a controller's ``describe()`` reports about how it acts."""
+def driver_digest(description: dict) -> str:
+    """The digest of everything a driver's ``describe()`` reports about how it acts."""
     return table_digest(description)
 
 
@@ -92,7 +92,7 @@ def _row_from_file(path: Path) -> dict | None:
     m = _episode_metadata(path)
     try:
         return {"file": path.name, "connector": m["connector"], "seed": int(m["seed"]),
-                "controller": m["controller"], "success": m["outcome"] == "success",
+                "driver": episode_driver(m) or m["driver"], "success": m["outcome"] == "success",
                 "termination_reason": m["termination_reason"], "duration_s": float(m["duration_s"])}
     except (KeyError, ValueError):  # an unreadable leftover is simply recorded again
         return None
@@ -139,15 +139,15 @@ def run_lock(out: Path) -> Iterator[None]:
 _ENVS: dict = {}
 
 
-def _controlled_env(job: Job, spec: ConnectorSpec, cfg: SimConfig):
-    """The (cached) environment of ``spec`` under ``cfg`` and a fresh controller for ``job`` in it."""
+def _driven_env(job: Job, spec: ConnectorSpec, cfg: SimConfig):
+    """The (cached) environment of ``spec`` under ``cfg`` and a fresh driver for ``job`` in it."""
     from cdp_sim.env import InsertionEnv
 
-    make_controller = controller_factory(job.controller)  # before the env: see controller_factory
+    make_driver = driver_factory(job.driver)  # before the env: see driver_factory
     key = (connector_digest(spec), sim_config_hash(cfg))  # what the env is built from, never an object's id
     if key not in _ENVS:
         _ENVS[key] = InsertionEnv(spec, cfg)
-    return _ENVS[key], make_controller(_ENVS[key])
+    return _ENVS[key], make_driver(_ENVS[key])
 
 
 def record_episode(job: Job, out: Path, cfg: SimConfig) -> dict:
@@ -156,24 +156,24 @@ def record_episode(job: Job, out: Path, cfg: SimConfig) -> dict:
     from cdp_sim.rollout import run_episode
 
     spec = load_connector(job.connector)
-    env, controller = _controlled_env(job, spec, cfg)
-    description = controller.describe()
-    recorder = EpisodeRecorder(out / job.filename, controller=job.controller,
-                               controller_config_hash=description["config_hash"],
+    env, driver = _driven_env(job, spec, cfg)
+    description = driver.describe()
+    recorder = EpisodeRecorder(out / job.filename, driver=job.driver,
+                               driver_config_hash=description["config_hash"],
                                thresholds=description.get("thresholds"),
-                               controller_config=description.get("config"),
-                               controller_digest=controller_digest(description))
+                               driver_config=description.get("config"),
+                               driver_digest=driver_digest(description))
     try:
-        result = run_episode(env, controller, job.seed, observers=[recorder])
+        result = run_episode(env, driver, job.seed, observers=[recorder])
     except BaseException:
         recorder.writer.abort()
         raise
     recorder.finish(result, cfg, spec)
-    return {"file": job.filename, "connector": result.connector, "seed": result.seed, "controller": job.controller,
+    return {"file": job.filename, "connector": result.connector, "seed": result.seed, "driver": job.driver,
             "success": result.success, "termination_reason": result.termination_reason,
             "duration_s": round(result.duration_s, 4), "peak_fz_n": round(result.peak_fz_n, 4),
             "wall_s": round(result.wall_s, 4), "sim_config_hash": sim_config_hash(cfg),
-            "connector_digest": connector_digest(spec), "controller_digest": controller_digest(description)}
+            "connector_digest": connector_digest(spec), "driver_digest": driver_digest(description)}
 
 
 def _changes(old: dict, new: dict, prefix: str = "") -> list[str]:
@@ -216,20 +216,21 @@ def _refuse_other_settings(path: Path, meta: dict[str, str], key: str, current: 
         raise EpisodeFileError(path, f"{problem} ({_listed(changes)}); {ELSEWHERE}")
 
 
-def _refuse_other_controller(path: Path, meta: dict[str, str], job: Job, description: dict) -> None:
-    recorded_digest = meta.get("controller_digest")
+def _refuse_other_driver(path: Path, meta: dict[str, str], job: Job, description: dict) -> None:
+    recorded_digest = meta.get("driver_digest")
     if not recorded_digest:
-        raise EpisodeFileError(path, f"records no controller_digest (an older cdp-collect wrote it, or it is "
-                                     f"unreadable), so a resume cannot tell whether controller '{job.controller}' "
-                                     f"changed; {ELSEWHERE}")
-    if recorded_digest == controller_digest(description):
+        why = "an older cdp-collect recorded it, as controller_digest" if meta.get("controller_digest") else \
+            "an older cdp-collect wrote it, or it is unreadable"
+        raise EpisodeFileError(path, f"records no driver_digest ({why}), so a resume cannot tell whether driver "
+                                     f"'{job.driver}' acts as it did when the episode was recorded; {ELSEWHERE}")
+    if recorded_digest == driver_digest(description):
         return
-    recorded = {"config_hash": meta.get("controller_config_hash"), "thresholds": _recorded(meta, "thresholds"),
-                "config": _recorded(meta, "controller_config")}
+    recorded = {"config_hash": meta.get("driver_config_hash"), "thresholds": _recorded(meta, "thresholds"),
+                "config": _recorded(meta, "driver_config")}
     now = {"config_hash": description["config_hash"], "thresholds": description.get("thresholds") or {},
            "config": description.get("config") or {}}
-    changes = _changes(recorded, now) or [f"description digest {recorded_digest} -> {controller_digest(description)}"]
-    raise EpisodeFileError(path, f"controller '{job.controller}' acts otherwise than when this episode was recorded "
+    changes = _changes(recorded, now) or [f"description digest {recorded_digest} -> {driver_digest(description)}"]
+    raise EpisodeFileError(path, f"driver '{job.driver}' acts otherwise than when this episode was recorded "
                                  f"({_listed(changes)}); {ELSEWHERE}")
 
 
@@ -240,8 +241,8 @@ def _refuse_unlike_episodes(done: list[tuple[Job, dict]], out: Path, cfg: SimCon
     settings = sim_config_hash(cfg)
     for job, row in done:
         path, spec = out / job.filename, specs[job.connector]
-        if row["controller"] != job.controller:
-            raise EpisodeFileError(path, f"recorded with controller '{row['controller']}', not '{job.controller}'; "
+        if row["driver"] != job.driver:
+            raise EpisodeFileError(path, f"recorded with driver '{row['driver']}', not '{job.driver}'; "
                                          f"{ELSEWHERE}")
         if row.get("connector_digest") != connector_digest(spec):
             _refuse_other_settings(path, _episode_metadata(path), "connector_spec", spec, f"connector {spec.name}",
@@ -251,13 +252,13 @@ def _refuse_unlike_episodes(done: list[tuple[Job, dict]], out: Path, cfg: SimCon
             _refuse_other_settings(path, _episode_metadata(path), "sim_config", cfg, "the simulator settings",
                                    "recorded with other simulator settings (--config) than this run's")
             row["sim_config_hash"] = settings
-    # Last, as it builds the controller (a policy loads its checkpoint); it reports the same on every connector.
+    # Last, as it builds the driver (a policy loads its checkpoint); it reports the same on every connector.
     first, _ = done[0]
-    description = _controlled_env(first, specs[first.connector], cfg)[1].describe()
+    description = _driven_env(first, specs[first.connector], cfg)[1].describe()
     for job, row in done:
-        if row.get("controller_digest") != controller_digest(description):
-            _refuse_other_controller(out / job.filename, _episode_metadata(out / job.filename), job, description)
-            row["controller_digest"] = controller_digest(description)
+        if row.get("driver_digest") != driver_digest(description):
+            _refuse_other_driver(out / job.filename, _episode_metadata(out / job.filename), job, description)
+            row["driver_digest"] = driver_digest(description)
 
 
 def pending_jobs(jobs: list[Job], out: Path, index: RunIndex, cfg: SimConfig) -> tuple[list[Job], list[Path]]:

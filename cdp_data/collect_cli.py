@@ -10,7 +10,7 @@ from typing import TYPE_CHECKING
 
 import click
 
-from cdp_data.controllers import ControllerError, registered
+from cdp_data.drivers import DriverError, registered
 from cdp_data.errors import EpisodeFileError
 from cdp_sim.config import SimConfig, load_sim_config
 from cdp_sim.connectors import load_connector, shipped_connector_names
@@ -34,14 +34,14 @@ def _fail(message: str) -> None:
               show_default=True, help="Run directory: one MCAP per episode plus index.json.")
 @click.option("--workers", default=1, show_default=True, type=click.IntRange(min=1),
               help="Episodes recorded in parallel processes.")
-@click.option("--controller", default="scripted", show_default=True,
+@click.option("--driver", default="scripted", show_default=True,
               help="scripted, or policy:CHECKPOINT once a trained policy is available.")
 @click.option("--config", "config_path", type=click.Path(dir_okay=False, path_type=Path), default=None,
               help="Simulator settings (TOML with [physics], [controller], ... tables).")
 @click.option("--strip", "strip_path", type=click.Path(dir_okay=False, path_type=Path), default=None,
               help="Also save a PNG strip of wrist and tactile frames of the first episode.")
 @click.option("--list-connectors", is_flag=True, help="Print the shipped connector names, one per line, and exit.")
-def main(connectors: str, episodes: int, seed: int, out: Path, workers: int, controller: str,
+def main(connectors: str, episodes: int, seed: int, out: Path, workers: int, driver: str,
          config_path: Path | None, strip_path: Path | None, list_connectors: bool) -> None:
     """Record episodes in the simulator, one MCAP file each; rerunning resumes an interrupted run."""
     if list_connectors:
@@ -57,17 +57,17 @@ def main(connectors: str, episodes: int, seed: int, out: Path, workers: int, con
         cfg = load_sim_config(config_path) if config_path else SimConfig()
         for name in names:
             load_connector(name)
-        registered(controller)
-        _collect(names, episodes, seed, out, workers, controller, cfg, strip_path)
-    except (ConfigError, ControllerError, EpisodeFileError, OSError) as err:
+        registered(driver)
+        _collect(names, episodes, seed, out, workers, driver, cfg, strip_path)
+    except (ConfigError, DriverError, EpisodeFileError, OSError) as err:
         _fail(str(err))
 
 
-def _collect(names: list[str], episodes: int, seed: int, out: Path, workers: int, controller: str,
+def _collect(names: list[str], episodes: int, seed: int, out: Path, workers: int, driver: str,
              cfg: SimConfig, strip_path: Path | None) -> None:
     from cdp_data.collect import RunIndex, plan_jobs, run_lock
 
-    jobs = plan_jobs(names, episodes, seed, controller)
+    jobs = plan_jobs(names, episodes, seed, driver)
     out.mkdir(parents=True, exist_ok=True)
     with run_lock(out):
         _record(jobs, RunIndex(out), out, workers, cfg)

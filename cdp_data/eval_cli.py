@@ -7,7 +7,7 @@ from pathlib import Path
 
 import click
 
-from cdp_data.controllers import ControllerError, controller_factory
+from cdp_data.drivers import DriverError, driver_factory
 from cdp_data.errors import EpisodeFileError
 from cdp_data.evaluate import EvaluationError, check_seeds, run_evaluation
 from cdp_data.report import terminal_summary
@@ -25,9 +25,9 @@ def _fail(message: str) -> None:
 
 
 @click.command()
-@click.option("--policy", "controller", required=True,
+@click.option("--policy", "driver", required=True,
               help="random, scripted, policy:RUN, callable:MODULE:FUNCTION (FUNCTION(env) returns the policy), or any "
-                   "other registered controller.")
+                   "other registered driver.")
 @click.option("--connector", "connectors", default="all", show_default=True,
               help="Connector name(s), comma-separated, paths to connector TOML files, or 'all'.")
 @click.option("--episodes", default=50, show_default=True, type=click.IntRange(min=1), help="Episodes per connector.")
@@ -41,7 +41,7 @@ def _fail(message: str) -> None:
               help="Simulator settings (TOML with [physics], [controller], ... tables).")
 @click.option("--allow-test-seeds", is_flag=True,
               help="Let the seeds reach into the test range: for the final evaluation only.")
-def main(controller: str, connectors: str, episodes: int, seed: int, out: Path, workers: int,
+def main(driver: str, connectors: str, episodes: int, seed: int, out: Path, workers: int,
          config_path: Path | None, allow_test_seeds: bool) -> None:
     """Run a policy for EPISODES episodes per connector, record them as cdp-collect does and report them as
     cdp-report does; rerunning resumes an interrupted evaluation."""
@@ -55,10 +55,10 @@ def main(controller: str, connectors: str, episodes: int, seed: int, out: Path, 
         cfg = load_sim_config(config_path) if config_path else SimConfig()
         for name in names:
             load_connector(name)
-        controller_factory(controller)  # an unknown policy, or one of an extra this install lacks, stops here
-        evaluation = run_evaluation(controller, names, episodes, seed, out, cfg, workers, allow_test_seeds,
+        driver_factory(driver)  # an unknown policy, or one of an extra this install lacks, stops here
+        evaluation = run_evaluation(driver, names, episodes, seed, out, cfg, workers, allow_test_seeds,
                                     on_episode=_print_episode)
-    except (ConfigError, ControllerError, EpisodeFileError, EvaluationError, OSError) as err:
+    except (ConfigError, DriverError, EpisodeFileError, EvaluationError, OSError) as err:
         _fail(str(err))
     if evaluation.others:
         click.echo(f"note: {out} also holds {evaluation.others} episodes outside this evaluation; the report leaves "

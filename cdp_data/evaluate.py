@@ -1,6 +1,6 @@
 """Evaluating any policy over a set of seeds: episodes recorded and reported exactly as our own rollouts are.
 
-The policy is any controller ``cdp-collect`` drives (``scripted``, ``policy:RUN``, ...) or one of two registered
+The policy is any driver ``cdp-collect`` drives (``scripted``, ``policy:RUN``, ...) or one of two registered
 here: ``random`` (increments drawn uniformly in the action space: the floor any policy should clear) and
 ``callable:MODULE:FUNCTION``, where ``FUNCTION(env)`` returns a policy ``policy(obs, info) -> (dx, dy, dz)`` with,
 where it has them, ``reset(obs, info)`` at each episode start and ``describe() -> dict`` (recorded with every
@@ -45,8 +45,8 @@ class EvaluationError(ValueError):
     """An evaluation that cannot run as asked: seeds it must not use, a policy that answers out of shape."""
 
 
-class CallableController:
-    """A policy callable as the controller a rollout drives: every step is the policy's own (phase ``policy``)."""
+class CallableDriver:
+    """A policy callable as the driver a rollout drives: every step is the policy's own (phase ``policy``)."""
 
     def __init__(self, name: str, policy: Callable):
         self.name = name
@@ -54,7 +54,7 @@ class CallableController:
 
     def describe(self) -> dict:
         config = self.policy.describe() if hasattr(self.policy, "describe") else {}
-        return {"controller": self.name, "config_hash": table_digest(config), "thresholds": {}, "config": config}
+        return {"driver": self.name, "config_hash": table_digest(config), "thresholds": {}, "config": config}
 
     def reset(self, obs: dict, info: dict) -> None:
         if hasattr(self.policy, "reset"):
@@ -85,15 +85,15 @@ class RandomPolicy:
         return self._rng.uniform(-self.max_increment_m, self.max_increment_m, 3)
 
 
-def make_random_controller(env, argument: str | None) -> CallableController:
-    """Controller factory registered as ``random``."""
+def make_random_driver(env, argument: str | None) -> CallableDriver:
+    """Driver factory registered as ``random``."""
     if argument:
         raise ValueError(f"random takes no argument, got '{argument}'")
-    return CallableController("random", RandomPolicy(env.cfg.controller.max_increment_m))
+    return CallableDriver("random", RandomPolicy(env.cfg.controller.max_increment_m))
 
 
-def make_callable_controller(env, argument: str | None) -> CallableController:
-    """Controller factory registered as ``callable``: ``callable:MODULE:FUNCTION``, ``FUNCTION(env)`` the policy."""
+def make_callable_driver(env, argument: str | None) -> CallableDriver:
+    """Driver factory registered as ``callable``: ``callable:MODULE:FUNCTION``, ``FUNCTION(env)`` the policy."""
     module_name, _, function_name = (argument or "").partition(":")
     if not module_name or not function_name:
         raise ValueError("give the policy's factory as callable:MODULE:FUNCTION (FUNCTION(env) returns the policy)")
@@ -106,7 +106,7 @@ def make_callable_controller(env, argument: str | None) -> CallableController:
     policy = factory(env)
     if not callable(policy):
         raise ValueError(f"{argument}(env) returned {type(policy).__name__}, not a policy (obs, info) -> action")
-    return CallableController(f"callable:{argument}", policy)
+    return CallableDriver(f"callable:{argument}", policy)
 
 
 def check_seeds(first: int, count: int, allow_test_seeds: bool = False) -> list[str]:
@@ -137,7 +137,7 @@ class Evaluation:
     files: ReportFiles
 
 
-def run_evaluation(controller: str, connectors: list[str], episodes: int, seed: int, out: Path, cfg: SimConfig,
+def run_evaluation(driver: str, connectors: list[str], episodes: int, seed: int, out: Path, cfg: SimConfig,
                    workers: int = 1, allow_test_seeds: bool = False,
                    on_episode: Callable[[dict], None] = lambda row: None) -> Evaluation:
     """Record the planned episodes not yet in ``out`` (as ``cdp-collect`` does), then report all of them into
@@ -145,7 +145,7 @@ def run_evaluation(controller: str, connectors: list[str], episodes: int, seed: 
     from cdp_data.collect import RunIndex, pending_jobs, plan_jobs, run_jobs, run_lock
 
     check_seeds(seed, episodes, allow_test_seeds)
-    jobs = plan_jobs(connectors, episodes, seed, controller)
+    jobs = plan_jobs(connectors, episodes, seed, driver)
     out.mkdir(parents=True, exist_ok=True)
     with run_lock(out):
         index = RunIndex(out)

@@ -14,6 +14,7 @@ import click
 import numpy as np
 
 from cdp_data.bags import episode_paths
+from cdp_data.drivers import episode_driver
 from cdp_data.errors import EpisodeFileError, TopicMapError
 from cdp_data.mcap_reader import Episode, read_episode
 from cdp_data.metrics import Sidecars, episode_facts, judge_outcome
@@ -67,8 +68,9 @@ def _summary(episode: Episode, settings: RobotSettings, sidecar: dict) -> list[s
     mapping = settings.topic_map
     duration = (episode.end_ns - episode.start_ns) / 1e9
     meta = episode.metadata
-    facts = ", ".join(f"{k}={meta[k]}" for k in ("connector", "seed", "controller", "outcome",
-                                                  "termination_reason") if k in meta)
+    shown = {"connector": meta.get("connector"), "seed": meta.get("seed"), "driver": episode_driver(meta),
+             "outcome": meta.get("outcome"), "termination_reason": meta.get("termination_reason")}
+    facts = ", ".join(f"{k}={v}" for k, v in shown.items() if v is not None)
     lines = [f"{episode.path}: {duration:.2f} s{'; ' + facts if facts else ''}"]
     for key, stream in sorted({**episode.series, **episode.images}.items()):
         n = len(stream.stamps_ns)

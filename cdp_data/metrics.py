@@ -12,7 +12,7 @@ gives the same numbers as a sim log:
   positive). No offset is subtracted here; a bag from an untared sensor must be tared upstream.
 - **Mean vertical force F̄z**: the time average of Fz over the window, the trapezoid integral of Fz
   over time divided by the window's duration — not the sample mean, so a wrench stream whose rate
-  varies (a real driver's jitter, dropped samples) does not weight some stretches more than others.
+  varies (a real controller's jitter, dropped samples) does not weight some stretches more than others.
 - **Peak vertical force Fz^max**: the largest Fz sample in the window (signed: a pull on the plug,
   Fz < 0, is not a contact load on the socket). The rollout's ``peak_fz_n`` in ``index.json`` is the
   largest ``|Fz|``; the two differ only when the largest excursion is a pull.
@@ -50,6 +50,7 @@ from pathlib import Path
 
 import numpy as np
 
+from cdp_data.drivers import LEGACY_KEY, episode_driver
 from cdp_data.errors import EpisodeFileError
 from cdp_data.mcap_reader import Episode
 from cdp_data.segment import MATED_MARGIN_M, is_mated
@@ -57,10 +58,10 @@ from cdp_sim.errors import ConfigError
 from cdp_sim.tomlconfig import read_toml
 
 SIDECAR_NAME = "episodes.toml"
-GROUP_KEYS = ("connector", "controller", "run")
+GROUP_KEYS = ("connector", "driver", "run")
 OUTCOMES = ("success", "failure", "unknown")
 MIN_WRENCH_COVERAGE = 0.95  # of the episode's duration; sensors of a real bag start and stop a little apart
-_SIDECAR_FIELDS = {"connector": str, "controller": str, "outcome": str, "termination_reason": str,
+_SIDECAR_FIELDS = {"connector": str, "driver": str, "outcome": str, "termination_reason": str,
                    "mated_tcp_z_m": float}
 
 
@@ -69,7 +70,7 @@ class EpisodeFacts:
     """What the recording cannot measure: the episode's labels and its outcome, if known."""
 
     connector: str = "unknown"
-    controller: str = "unknown"
+    driver: str = "unknown"
     seed: int | None = None
     outcome: str = "unknown"
     termination_reason: str = "unknown"
@@ -97,7 +98,7 @@ class Sidecar:
     folder's name) overrides them for one episode::
 
         connector = "te_mini_umnl_6"
-        controller = "policy:vft"
+        driver = "policy:vft"
         mated_tcp_z_m = 0.0131          # success when the TCP z gets this low (world frame, m)
         [episodes."bag_007.mcap"]
         outcome = "failure"
@@ -130,7 +131,7 @@ def read_sidecar(run_dir: Path) -> Sidecar:
 
 def _check_sidecar_table(path: Path, prefix: str, table: dict) -> None:
     for key, value in table.items():
-        kind = _SIDECAR_FIELDS.get(key)
+        kind = _SIDECAR_FIELDS.get("driver" if key == LEGACY_KEY else key)
         if kind is None:
             raise ConfigError(str(path), f"unknown key '{prefix}{key}' (known: {', '.join(_SIDECAR_FIELDS)})")
         if not isinstance(value, kind) and not (kind is float and isinstance(value, int)):
@@ -158,7 +159,8 @@ def episode_facts(episode: Episode, sidecar: dict | None = None, rule: OutcomeRu
     """The episode's facts, each from the first source that has it (see the module's docstring)."""
     metadata, side = episode.metadata, sidecar or {}
     seed = metadata.get("seed")
-    labels = {k: str(metadata.get(k) or side.get(k) or "unknown") for k in ("connector", "controller")}
+    labels = {"connector": str(metadata.get("connector") or side.get("connector") or "unknown"),
+              "driver": str(episode_driver(metadata) or episode_driver(side) or "unknown")}
     mated = next((float(m) for m in (metadata.get("mated_tcp_z_m"), side.get("mated_tcp_z_m"), rule.mated_tcp_z_m)
                   if m is not None), None)
     known = {"seed": _int_or_none(seed), "mated_tcp_z_m": mated, **labels}
@@ -204,7 +206,7 @@ class EpisodeMetrics:
     file: str
     run: str
     connector: str
-    controller: str
+    driver: str
     seed: int | None
     outcome: str  # "success", "failure" or "unknown"
     termination_reason: str
@@ -245,7 +247,7 @@ def episode_metrics(episode: Episode, run: str = "", sidecar: dict | None = None
     outcome, reason, succeeded_ns = judge_outcome(episode, facts, rule.mated_margin_m)
     done = end if succeeded_ns is None else succeeded_ns
     return EpisodeMetrics(
-        file=str(episode.path), run=run, connector=facts.connector, controller=facts.controller, seed=facts.seed,
+        file=str(episode.path), run=run, connector=facts.connector, driver=facts.driver, seed=facts.seed,
         outcome=outcome, termination_reason=reason, outcome_source=facts.source,
         completion_time_s=(done - start) / 1e9, mean_fz_n=time_average(stamps, fz), peak_fz_n=float(fz.max()),
         duration_s=(end - start) / 1e9, wrench_samples=len(stamps))

@@ -42,18 +42,18 @@ class EpisodeRecorder:
     """Writes observations at the policy rate, the wrench and TCP at the controller rate, the commanded
     increments and (for the demonstrator) the phase; episode facts go into a metadata record.
 
-    ``controller_digest`` identifies everything the controller reported about itself and ``finish``'s
+    ``driver_digest`` identifies everything the driver reported about itself and ``finish``'s
     ``connector`` the full connector spec: a resumed collection compares both with its own."""
 
-    def __init__(self, path: str | Path, controller: str, controller_config_hash: str = "",
-                 thresholds: dict | None = None, controller_config: dict | None = None,
-                 flush_interval_s: float = 1.0, controller_digest: str = ""):
+    def __init__(self, path: str | Path, driver: str, driver_config_hash: str = "",
+                 thresholds: dict | None = None, driver_config: dict | None = None,
+                 flush_interval_s: float = 1.0, driver_digest: str = ""):
         self.writer = EpisodeWriter(path, flush_interval_s=flush_interval_s)
-        self.controller = controller
-        self.controller_config_hash = controller_config_hash
-        self.controller_digest = controller_digest
+        self.driver = driver
+        self.driver_config_hash = driver_config_hash
+        self.driver_digest = driver_digest
         self.thresholds = thresholds or {}
-        self.controller_config = controller_config or {}
+        self.driver_config = driver_config or {}
         self._reset_info: dict = {}
         self._last_stamp_ns = 0
 
@@ -140,14 +140,14 @@ class EpisodeRecorder:
             "connector": result.connector,
             "seed": str(result.seed),
             "randomization": info.get("draw", {}),
-            "controller": self.controller,
-            "controller_config_hash": self.controller_config_hash,
-            "controller_digest": self.controller_digest,
+            "driver": self.driver,
+            "driver_config_hash": self.driver_config_hash,
+            "driver_digest": self.driver_digest,
             "outcome": "success" if result.success else "failure",
             "termination_reason": result.termination_reason,
             "duration_s": f"{result.duration_s:.4f}",
             "thresholds": self.thresholds,
-            "controller_config": self.controller_config,
+            "driver_config": self.driver_config,
             # z_th of the paper's insertion phase: the TCP height at which this plug is fully mated.
             "mated_tcp_z_m": info.get("privileged", {}).get("mated_tcp_z_m"),
             # Every rollout's, a policy's as well as a demo's: how deep contacts sank in, the largest forces.

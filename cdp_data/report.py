@@ -94,7 +94,7 @@ class EpisodeRecord:
 
 @dataclass(frozen=True)
 class ReportOptions:
-    group_by: tuple[str, ...] = ("connector", "controller")
+    group_by: tuple[str, ...] = ("connector", "driver")
     compare: bool = False
     paper_reference: bool = False
     seed: int = 0  # for the jitter of points in distribution plots, so a report is reproducible
@@ -326,10 +326,10 @@ def episode_table(records: Sequence[EpisodeRecord], out: Path) -> Table:
         m = r.metrics
         rrd = r.rrd.relative_to(out).as_posix() if r.rrd else ""
         rrds.append(rrd)
-        rows.append([m.run, Path(m.file).name, m.connector, m.controller, m.outcome, m.termination_reason,
+        rows.append([m.run, Path(m.file).name, m.connector, m.driver, m.outcome, m.termination_reason,
                      f"{m.completion_time_s:.3f}", f"{m.mean_fz_n:.3f}", f"{m.peak_fz_n:.3f}", m.outcome_source,
                      Path(rrd).name, f"rerun {shlex.quote(rrd)}" if rrd else ""])
-    header = ["run", "file", "connector", "controller", "outcome", "termination", "T [s]", "F̄z [N]", "Fz^max [N]",
+    header = ["run", "file", "connector", "driver", "outcome", "termination", "T [s]", "F̄z [N]", "Fz^max [N]",
               "outcome from", "rerun", "open with"]
     note = ("Each recording opens in the Rerun viewer with the command beside it, run in the report's directory "
             "(or with cdp-report --view FILE.rrd): the 3-D replay beside the images, forces and phases."

@@ -53,7 +53,7 @@ def parse_group_by(text: str) -> tuple[str, ...]:
 @click.argument("runs", nargs=-1, metavar="RUN…")
 @click.option("--out", type=click.Path(file_okay=False, path_type=Path), default=None,
               help="Report directory: report.html, report.md, CSVs, plots/ (and rrd/ with --rrd).")
-@click.option("--group-by", "group_by", default="connector,controller", show_default=True,
+@click.option("--group-by", "group_by", default="connector,driver", show_default=True,
               help=f"Comma-separated grouping of the results table, from {', '.join(GROUP_KEYS)}.")
 @click.option("--rrd", is_flag=True, help="Also write one Rerun recording (.rrd) per episode under OUT/rrd/.")
 @click.option("--compare", is_flag=True,

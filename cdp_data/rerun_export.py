@@ -46,6 +46,7 @@ from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
 
 from cdp_data.bags import is_bag, read_bag
+from cdp_data.drivers import episode_driver
 from cdp_data.mcap_reader import Episode, ImageSeries
 from cdp_data.metrics import EpisodeMetrics
 from cdp_data.robot import DEFAULT_SETTINGS, RobotSettings
@@ -186,9 +187,8 @@ def _log_outcome(rec: rr.RecordingStream, episode: Episode, metrics: EpisodeMetr
     outcome = metrics.outcome if metrics else str(meta.get("outcome", "unknown"))
     reason = metrics.termination_reason if metrics else str(meta.get("termination_reason", "unknown"))
     lines = [f"# {episode.path.name}", "", f"**outcome**: {outcome} ({reason})", ""]
-    for key in ("connector", "seed", "controller"):
-        if key in meta:
-            lines.append(f"- {key}: {meta[key]}")
+    facts = {"connector": meta.get("connector"), "seed": meta.get("seed"), "driver": episode_driver(meta)}
+    lines += [f"- {key}: {value}" for key, value in facts.items() if value is not None]
     if metrics:
         lines += [f"- completion time: {metrics.completion_time_s:.3f} s", f"- mean Fz: {metrics.mean_fz_n:.3f} N",
                   f"- peak Fz: {metrics.peak_fz_n:.3f} N", f"- outcome from: {metrics.outcome_source}"]

@@ -8,7 +8,7 @@ then the episode's outcome (``success`` / ``failure``) labels its terminal step.
 ``is_mated`` is the project's one definition of a mated plug seen from the TCP: the report's
 success-by-height rule (``cdp_data.metrics``) uses it too.
 
-The phase machine runs on the synchronized steps (the control steps at which a controller decides),
+The phase machine runs on the synchronized steps (the control steps at which a driver decides),
 as the demonstrator does, so the labels mean "the phase decided from the observation at this step".
 Robustness to sensor noise: Fz at a step is the median of the wrench samples in the
 ``filter_window_s`` before it, at whatever rate the wrench was recorded (real bags differ from the

@@ -67,7 +67,7 @@ class DemonstratorConfig:
 
 @dataclass
 class DemonstratorStep:
-    action: np.ndarray  # what is recorded: the controller's own decision
+    action: np.ndarray  # what is recorded: the demonstrator's own decision
     phase: str
     executed: np.ndarray | None = None  # what the robot is sent, where that differs (an injected perturbation)
 
@@ -76,11 +76,11 @@ class ScriptedDemonstrator:
     name = "scripted"
 
     def describe(self) -> dict:
-        """What an episode file records about its controller."""
+        """What an episode file records about its driver."""
         cfg = dataclasses.asdict(self.cfg)
         digest = table_digest(cfg)
         thresholds = {k: cfg[k] for k in ("contact_force_n", "release_force_n", "mated_margin_m")}
-        return {"controller": self.name, "config_hash": digest, "thresholds": thresholds, "config": cfg}
+        return {"driver": self.name, "config_hash": digest, "thresholds": thresholds, "config": cfg}
 
     def __init__(self, controller: ControllerConfig, cfg: DemonstratorConfig | None = None):
         self.cfg = cfg or DemonstratorConfig()
@@ -159,8 +159,8 @@ class ScriptedDemonstrator:
         return DemonstratorStep(np.clip(action, -self.max_increment_m, self.max_increment_m), self.phase)
 
 
-def make_scripted_controller(env, argument: str | None) -> ScriptedDemonstrator:
-    """Controller factory registered as ``scripted`` (see ``cdp_data.controllers``). The argument, if any, is a
+def make_scripted_driver(env, argument: str | None) -> ScriptedDemonstrator:
+    """Driver factory registered as ``scripted`` (see ``cdp_data.drivers``). The argument, if any, is a
     settings profile or file whose ``[scripted]`` table gives the settings (``scripted:v2``), then overrides of
     ``DemonstratorConfig`` fields with JSON values: ``scripted:v2,perturbation_std_m=0.0003,align_actual_tip=true``."""
     items = list(filter(None, (argument or "").split(",")))
@@ -178,4 +178,4 @@ def make_scripted_controller(env, argument: str | None) -> ScriptedDemonstrator:
         except json.JSONDecodeError:
             raise ValueError(f"'{name}' needs a JSON value (a number, true or false), got '{value}'") from None
     return ScriptedDemonstrator(env.cfg.controller,
-                                dataclass_from_dict(DemonstratorConfig, settings, "scripted controller"))
+                                dataclass_from_dict(DemonstratorConfig, settings, "scripted demonstrator"))

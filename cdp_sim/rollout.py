@@ -1,4 +1,4 @@
-"""Running one episode: an env, a controller (scripted demonstrator or policy) and optional observers.
+"""Running one episode: an env, a driver (scripted demonstrator or policy) and optional observers.
 
 Anything with ``reset(obs, info)`` and ``act(obs, info) -> step`` (``step.action``, ``step.phase`` and
 ``step.executed``, the increment sent instead of ``action`` where they differ) drives the env;
@@ -17,7 +17,7 @@ import numpy as np
 from cdp_sim.env import InsertionEnv
 
 
-class EpisodeController(Protocol):
+class EpisodeDriver(Protocol):
     name: str
 
     def reset(self, obs: dict, info: dict) -> None: ...
@@ -62,18 +62,18 @@ class EpisodeObserver(Protocol):
     def on_step(self, step: Transition) -> None: ...
 
 
-def run_episode(env: InsertionEnv, controller: EpisodeController, seed: int,
+def run_episode(env: InsertionEnv, driver: EpisodeDriver, seed: int,
                 observers: Sequence[EpisodeObserver] = ()) -> EpisodeResult:
-    """Roll out one episode with ``controller``, showing every transition to ``observers``."""
+    """Roll out one episode with ``driver``, showing every transition to ``observers``."""
     start = time.perf_counter()
     obs, info = env.reset(seed=seed)
-    controller.reset(obs, info)
+    driver.reset(obs, info)
     for observer in observers:
         observer.on_reset(obs, info)
     phases, steps, peak, peak_lateral = [], 0, 0.0, 0.0
     next_info = info
     while True:
-        decision = controller.act(obs, info)
+        decision = driver.act(obs, info)
         action = np.asarray(decision.action, dtype=np.float32)
         executed = action if decision.executed is None else np.asarray(decision.executed, dtype=np.float32)
         next_obs, _, terminated, truncated, next_info = env.step(executed)

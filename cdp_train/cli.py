@@ -64,7 +64,7 @@ class _Progress:
 @click.option("--freeze", "frozen", multiple=True, metavar="PREFIX",
               help="Keep the parameters under this name prefix fixed (repeatable), e.g. --freeze obs_encoder.wrist.")
 @click.option("--train-on-failures", is_flag=True,
-              help="Train on failed episodes too (DAgger rollouts, recorded with --controller dagger:RUN_DIR, "
+              help="Train on failed episodes too (DAgger rollouts, recorded with --driver dagger:RUN_DIR, "
                    "carry the expert's label on every step, whatever the outcome).")
 def main(dataset: Path, modalities: str, preset: str, epochs: int, batch_size: int, seed: int, out: Path,
          resume: bool, init: Path | None, vision_weights: Path | None, tactile_weights: Path | None,

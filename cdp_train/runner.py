@@ -8,7 +8,7 @@ first frame), predicts ``horizon`` increments from the last ``n_obs_steps`` obse
 as the training data (JPEG for the wrist camera, lossless for the pads), so the policy sees what it was
 trained on.
 
-The simulator's rollouts run the same runner: `PolicyDriver` (``cdp-collect --controller policy:RUN``) and
+The simulator's rollouts run the same runner: `PolicyDriver` (``cdp-collect --driver policy:RUN``) and
 `DaggerDriver` (``dagger:RUN``) drive an episode through the interface the scripted demonstrator has,
 ``reset(obs, info)`` then ``act(obs, info)`` once per policy step, and hand the env's observation, whose
 keys are the runner's, to `PolicyRunner.next_increment`.
@@ -25,9 +25,9 @@ import cv2
 import numpy as np
 import torch
 
-from cdp_data.controllers import ControllerSpec
+from cdp_data.drivers import DriverSpec
 from cdp_data.recorder import JPEG_QUALITY
-from cdp_sim.demonstrator import DemonstratorStep, ScriptedDemonstrator, make_scripted_controller
+from cdp_sim.demonstrator import DemonstratorStep, ScriptedDemonstrator, make_scripted_driver
 from cdp_train.checkpoint import (
     CONFIG_FILE,
     EMA_FILE,
@@ -242,7 +242,7 @@ class PolicyDriver:
 
     def describe(self) -> dict:
         runner = self.runner
-        return {"controller": self.name, "config_hash": runner.config.config_hash(), "thresholds": {},
+        return {"driver": self.name, "config_hash": runner.config.config_hash(), "thresholds": {},
                 "checkpoint": runner.checkpoint, "config": {"action_steps": runner.action_steps,
                                                             "zeroed": sorted(runner.zeroed), "weights": runner.weights}}
 
@@ -253,11 +253,11 @@ class PolicyDriver:
         return DemonstratorStep(self.runner.next_increment(obs), "policy")
 
 
-def make_policy_controller(env, argument: str | None) -> PolicyDriver:
-    """Factory registered as ``policy``: ``--controller policy:RUN_OR_CHECKPOINT_DIR``, with options after a ``?``,
+def make_policy_driver(env, argument: str | None) -> PolicyDriver:
+    """Factory registered as ``policy``: ``--driver policy:RUN_OR_CHECKPOINT_DIR``, with options after a ``?``,
     joined by ``&``: ``zero=force`` (or ``zero=force,tactile``) runs it with those inputs zeroed,
     ``action_steps=N`` executes N steps of each chunk instead of the config's."""
-    spec = ControllerSpec.of("policy", argument)
+    spec = DriverSpec.of("policy", argument)
     if not spec.argument:
         raise ValueError("give the checkpoint directory: policy:CHECKPOINT_DIR")
     zeroed, action_steps = frozenset(), None
@@ -320,7 +320,7 @@ class DaggerDriver:
 
     def describe(self) -> dict:
         expert = self.expert.describe()
-        return {**expert, "controller": self.name, "config": {"expert": expert["config"],
+        return {**expert, "driver": self.name, "config": {"expert": expert["config"],
                                                                "policy": self.policy.describe()}}
 
     def reset(self, obs: dict, info: dict) -> None:
@@ -332,13 +332,13 @@ class DaggerDriver:
         return DemonstratorStep(label.action, label.phase, executed=self.policy.act(obs, info).action)
 
 
-def make_dagger_controller(env, argument: str | None) -> DaggerDriver:
-    """Factory registered as ``dagger``: ``--controller 'dagger:RUN_DIR?expert=FIELD=VALUE,…'``. ``expert=``
+def make_dagger_driver(env, argument: str | None) -> DaggerDriver:
+    """Factory registered as ``dagger``: ``--driver 'dagger:RUN_DIR?expert=FIELD=VALUE,…'``. ``expert=``
     takes the scripted demonstrator's overrides (e.g. ``expert=align_actual_tip=true``); the other options are
     the ``policy`` factory's."""
-    spec = ControllerSpec.of("dagger", argument)
+    spec = DriverSpec.of("dagger", argument)
     if not spec.argument:
         raise ValueError("give the checkpoint directory: dagger:CHECKPOINT_DIR[?expert=FIELD=VALUE,…]")
-    policy = ControllerSpec("policy", spec.argument, tuple(o for o in spec.options if o[0] != "expert"))
-    return DaggerDriver(make_policy_controller(env, policy.factory_argument),
-                        make_scripted_controller(env, ",".join(spec.values("expert"))))
+    policy = DriverSpec("policy", spec.argument, tuple(o for o in spec.options if o[0] != "expert"))
+    return DaggerDriver(make_policy_driver(env, policy.factory_argument),
+                        make_scripted_driver(env, ",".join(spec.values("expert"))))

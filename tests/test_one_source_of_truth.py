@@ -1,5 +1,5 @@
 """Each concept written once and read everywhere: connector domains, modality sets and their labels, the
-policy rate, the tactile fingers, the controller spec."""
+policy rate, the tactile fingers, the driver spec."""
 
 import dataclasses
 
@@ -10,7 +10,7 @@ from click.testing import CliRunner
 
 from cdp_data import paper_reference, report
 from cdp_data.collect_cli import main as collect_main
-from cdp_data.controllers import ControllerError, ControllerSpec, available_controllers
+from cdp_data.drivers import DriverError, DriverSpec, available_drivers
 from cdp_data.modalities import MODALITY_SETS
 from cdp_data.segment_cli import main as segment_main
 from cdp_data.shards import IMAGE_SOURCES, TACTILE
@@ -88,33 +88,33 @@ def test_the_tactile_fingers_are_the_sensors_and_a_policy_reads_those_of_its_con
 @pytest.mark.parametrize("text", ["scripted", "scripted:perturbation_std_m=0.0003,align_actual_tip=true",
                                   "policy:runs/p/best_checkpoint?zero=force,tactile&action_steps=3",
                                   "dagger:runs/p?expert=align_actual_tip=true&expert=upright_in_socket_m=0.0016"])
-def test_a_controller_spec_parses_into_its_parts_and_formats_back_unchanged(text):
-    assert str(ControllerSpec.parse(text)) == text
+def test_a_driver_spec_parses_into_its_parts_and_formats_back_unchanged(text):
+    assert str(DriverSpec.parse(text)) == text
 
 
-def test_a_controller_spec_keeps_repeated_options_in_order_and_refuses_one_without_a_value():
-    spec = ControllerSpec.parse("dagger:runs/p?expert=a=1&zero=force&expert=b=2")
+def test_a_driver_spec_keeps_repeated_options_in_order_and_refuses_one_without_a_value():
+    spec = DriverSpec.parse("dagger:runs/p?expert=a=1&zero=force&expert=b=2")
     assert (spec.name, spec.argument) == ("dagger", "runs/p")
     assert spec.values("expert") == ["a=1", "b=2"]
     assert spec.factory_argument == "runs/p?expert=a=1&zero=force&expert=b=2"
-    assert str(ControllerSpec("policy", "runs/p", (("zero", "force"),))) == "policy:runs/p?zero=force"
-    with pytest.raises(ControllerError, match="controller 'policy': option 'steps' is not KEY=VALUE"):
-        ControllerSpec.parse("policy:runs/p?steps")
+    assert str(DriverSpec("policy", "runs/p", (("zero", "force"),))) == "policy:runs/p?zero=force"
+    with pytest.raises(DriverError, match="driver 'policy': option 'steps' is not KEY=VALUE"):
+        DriverSpec.parse("policy:runs/p?steps")
 
 
-@pytest.mark.parametrize(("controller", "problem"), [
-    ("policy:runs/p?steps", "controller 'policy': option 'steps' is not KEY=VALUE"),
-    ("joystick:left", f"unknown controller 'joystick' (available: {', '.join(available_controllers())})"),
+@pytest.mark.parametrize(("driver", "problem"), [
+    ("policy:runs/p?steps", "driver 'policy': option 'steps' is not KEY=VALUE"),
+    ("joystick:left", f"unknown driver 'joystick' (available: {', '.join(available_drivers())})"),
 ])
-def test_collect_names_a_bad_controller_spec_in_one_line(controller, problem, tmp_path):
-    result = CliRunner().invoke(collect_main, ["--controller", controller, "--out", str(tmp_path / "run")])
+def test_collect_names_a_bad_driver_spec_in_one_line(driver, problem, tmp_path):
+    result = CliRunner().invoke(collect_main, ["--driver", driver, "--out", str(tmp_path / "run")])
     assert result.exit_code == 2 and result.stderr == f"cdp-collect: error: {problem}\n"
     assert not (tmp_path / "run").exists()
 
 
 def test_an_unknown_policy_option_is_one_line_naming_it(tmp_path):
-    result = CliRunner().invoke(collect_main, ["--controller", f"policy:{tmp_path}?steps=2", "--episodes", "1",
+    result = CliRunner().invoke(collect_main, ["--driver", f"policy:{tmp_path}?steps=2", "--episodes", "1",
                                                "--out", str(tmp_path / "run")])
     assert result.exit_code == 2
-    assert result.stderr == (f"cdp-collect: error: controller 'policy:{tmp_path}?steps=2': unknown option 'steps=2' "
+    assert result.stderr == (f"cdp-collect: error: driver 'policy:{tmp_path}?steps=2': unknown option 'steps=2' "
                              "(use zero=force, zero=tactile, zero=force,tactile or action_steps=N)\n")

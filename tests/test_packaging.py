@@ -86,8 +86,8 @@ def test_the_train_extra_holds_torch_pinned_exactly_and_the_modules_a_missing_ex
     assert sorted(_requirement_name(r) for r in train) == sorted(EXTRA_MODULES["train"])
 
 
-def test_every_console_script_and_controller_entry_point_resolves():
-    targets = list(PROJECT["scripts"].values()) + list(PROJECT["entry-points"]["contactdp.controllers"].values())
+def test_every_console_script_and_driver_entry_point_resolves():
+    targets = list(PROJECT["scripts"].values()) + list(PROJECT["entry-points"]["contactdp.drivers"].values())
     # A fresh interpreter, as a console script gets: this test process may already hold modules or a GL context.
     check = ("import importlib, sys\n"
              "for target in sys.argv[1:]:\n"
@@ -131,7 +131,7 @@ def test_without_torch_a_command_that_needs_it_says_so_in_one_line(tmp_path):
     cases = {
         "cdp-train": ["cdp_train.console:cdp_train", "--help"],
         "cdp-study": ["cdp_train.console:cdp_study", "quick", "--out", str(tmp_path / "study")],
-        "cdp-collect": ["cdp_data.collect_cli:main", "--controller", "policy:runs/x", "--episodes", "1",
+        "cdp-collect": ["cdp_data.collect_cli:main", "--driver", "policy:runs/x", "--episodes", "1",
                         "--out", str(tmp_path / "collect")],
         "cdp-eval": ["cdp_data.eval_cli:main", "--policy", "policy:runs/x", "--episodes", "1",
                      "--out", str(tmp_path / "eval")],

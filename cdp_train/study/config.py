@@ -11,7 +11,7 @@ from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
-from cdp_data.controllers import ControllerSpec
+from cdp_data.drivers import DriverSpec
 from cdp_sim.config import SimConfig
 from cdp_sim.connectors import load_connector
 from cdp_sim.demonstrator import DemonstratorConfig
@@ -147,11 +147,11 @@ class StudyConfig:
 
     @property
     def demonstrator(self) -> str:
-        """The controller spec the demos are collected with."""
+        """The driver spec the demos are collected with."""
         options = self.expert_options
         if self.demo_perturbation_std_m > 0:
             options = [f"perturbation_std_m={self.demo_perturbation_std_m}", *options]
-        return str(ControllerSpec("scripted", ",".join(options)))
+        return str(DriverSpec("scripted", ",".join(options)))
 
 
 def shipped_study_names() -> list[str]:

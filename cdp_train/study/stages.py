@@ -25,7 +25,7 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
-from cdp_data.controllers import ControllerSpec
+from cdp_data.drivers import DriverSpec
 from cdp_sim.config import POLICY_RATE_HZ
 from cdp_train.study.action_change import action_change_when_zeroed
 from cdp_train.study.config import StudyConfig
@@ -124,13 +124,13 @@ class Study:
         return self.state
 
     # ---------------------------------------------------------------- stages
-    def _collect(self, out: Path, connectors, episodes: int, seed: int, controller: ControllerSpec | str) -> dict:
+    def _collect(self, out: Path, connectors, episodes: int, seed: int, driver: DriverSpec | str) -> dict:
         """Record the plan's episodes into ``out`` as cdp-collect does (resuming, under its run lock); the count of
         them and of their successes, leaving out other episodes the directory holds."""
         from cdp_data.collect import RunIndex, pending_jobs, plan_jobs, run_jobs, run_lock
 
         out.mkdir(parents=True, exist_ok=True)
-        jobs = plan_jobs(list(connectors), episodes, seed, str(controller))
+        jobs = plan_jobs(list(connectors), episodes, seed, str(driver))
         with run_lock(out):
             index = RunIndex(out)
             todo, _ = pending_jobs(jobs, out, index, self.sim)
@@ -205,9 +205,9 @@ class Study:
     def _evaluate(self, run: Path, out: Path, connectors, episodes: int | None = None,
                   options: tuple[tuple[str, str], ...] = ()) -> dict:
         """Closed-loop episodes of a training run's policy on the evaluation seeds (``options``: the policy
-        controller's, e.g. (("zero", "force"),))."""
+        driver's, e.g. (("zero", "force"),))."""
         return self._collect(out, connectors, episodes or self.cfg.eval_episodes, EVAL_SEED,
-                             ControllerSpec("policy", str(self._weights(run)), options))
+                             DriverSpec("policy", str(self._weights(run)), options))
 
     def stage_eval(self) -> dict:
         return {name: self._evaluate(self.root / "policies" / name, self.root / "eval" / name, IN_DOMAIN)
@@ -264,7 +264,7 @@ class Study:
             for round_ in range(1, self.cfg.dagger_rounds + 1):
                 work = dagger_work(self.root, name, round_)
                 rollouts = self._collect(work / "rollouts", IN_DOMAIN, self.cfg.dagger_rollouts, dagger_seed(round_),
-                                         ControllerSpec("dagger", str(weights), expert))
+                                         DriverSpec("dagger", str(weights), expert))
                 self._extend_dataset(dataset, sorted((work / "rollouts").glob("*.mcap")), work / "dataset")
                 trained = self._train(f"dagger {name} round {round_}", POLICIES[name], work / "dataset",
                                       work / "policy", self.cfg.dagger_epochs, init=str(weights),

@@ -129,7 +129,7 @@ def test_resume_refuses_a_connector_whose_spec_changed_and_says_which_field(tmp_
 
 
 def test_resume_refuses_episodes_that_do_not_record_their_settings(tmp_path, short_run):
-    """Episodes from before the connector spec and controller were recorded cannot be told apart from
+    """Episodes from before the connector spec and driver were recorded cannot be told apart from
     another geometry's: the resume refuses them rather than guess."""
     out = tmp_path / "run"
     cfg = SimConfig(task=TaskConfig(t_max_s=0.3))
@@ -144,7 +144,7 @@ def test_resume_refuses_episodes_that_do_not_record_their_settings(tmp_path, sho
         f"changed; record this run into another --out"]
 
 
-def test_resume_refuses_a_controller_that_now_acts_otherwise(tmp_path, short_run, monkeypatch):
+def test_resume_refuses_a_driver_that_now_acts_otherwise(tmp_path, short_run, monkeypatch):
     out = tmp_path / "run"
     args = ["--connector", "te_mini_umnl_4", "--episodes", "1", "--config", str(short_run), "--out", str(out)]
     assert _collect(*args).exit_code == 0
@@ -153,7 +153,7 @@ def test_resume_refuses_a_controller_that_now_acts_otherwise(tmp_path, short_run
     assert other_seed.exit_code == 0 and "0/1 succeeded" in other_seed.output and "1 recorded" in other_seed.output
     assert f"note: {out} also holds 1 episodes outside this command's plan" in other_seed.output
 
-    # The same controller name reports another setup, as an updated demonstrator or a retrained policy does.
+    # The same driver name reports another setup, as an updated demonstrator or a retrained policy does.
     describe = ScriptedDemonstrator.describe
 
     def retuned(self):
@@ -165,7 +165,7 @@ def test_resume_refuses_a_controller_that_now_acts_otherwise(tmp_path, short_run
     result = _collect(*args)
     assert result.exit_code == 2
     assert _error_lines(result) == [
-        f"cdp-collect: error: {out / 'te_mini_umnl_4_s000000.mcap'}: controller 'scripted' acts otherwise than "
+        f"cdp-collect: error: {out / 'te_mini_umnl_4_s000000.mcap'}: driver 'scripted' acts otherwise than "
         f"when this episode was recorded (config.align_gain 0.5 -> 0.45); record this run into another --out"]
 
 

@@ -160,7 +160,7 @@ def write_episode(path: Path, fz: float, outcome: str, frames: int = 0) -> Path:
     for t in np.arange(0.0, 2.0, 0.01):
         w.write("wrench", ros2.wrench_stamped(stamp(t), "ft_sensor", [0.0, 0.0, fz, 0.0, 0.0, 0.0]), stamp(t))
         w.write("tcp_pose", ros2.pose_stamped(stamp(t), "world", [0.0, 0.0, 0.02]), stamp(t))
-    w.add_metadata(EPISODE_METADATA, {"connector": "c", "controller": "ctl", "outcome": outcome,
+    w.add_metadata(EPISODE_METADATA, {"connector": "c", "driver": "ctl", "outcome": outcome,
                                       "termination_reason": "timeout"})
     return w.finish()
 

@@ -36,7 +36,7 @@ def test_random_and_scripted_policies_are_recorded_and_reported_like_our_rollout
     assert scripted.content.overall.successes == 2
     random_run = run_evaluation("random", ["te_mini_umnl_6"], 2, DEVELOPMENT.start, tmp_path / "random", cfg)
     assert not any(row["success"] for row in random_run.rows)
-    assert {row["controller"] for row in random_run.rows} == {"random"}
+    assert {row["driver"] for row in random_run.rows} == {"random"}
 
 
 def test_a_policy_from_any_module_runs_through_the_cli(tmp_path, monkeypatch):
@@ -55,7 +55,7 @@ def test_a_policy_from_any_module_runs_through_the_cli(tmp_path, monkeypatch):
                                             "--config", str(tmp_path / "short.toml")])
     assert result.exit_code == 0, result.output
     assert "usb_a" in result.output and (out / "report" / "report.html").is_file()
-    assert json.loads((out / "index.json").read_text())["episodes"][0]["controller"] == "callable:downward:make"
+    assert json.loads((out / "index.json").read_text())["episodes"][0]["driver"] == "callable:downward:make"
 
 
 @pytest.mark.parametrize(("seed", "episodes", "problem"), [

@@ -50,7 +50,7 @@ def _episode(path: Path, *, wrench_times=None, tcp=True, duration_s: float | Non
             writer.write("wrist_image", ros2.compressed_image(stamp(t), "cam", "jpeg", _jpeg(k)), stamp(t))
         if flush_every and k % flush_every == flush_every - 1:
             writer.flush()
-    meta = {"connector": "c1", "controller": "ctl", "outcome": "success", "termination_reason": "success"}
+    meta = {"connector": "c1", "driver": "ctl", "outcome": "success", "termination_reason": "success"}
     if duration_s is not None:
         meta["duration_s"] = f"{duration_s:.4f}"
     writer.add_metadata(EPISODE_METADATA, meta)

@@ -72,7 +72,7 @@ def test_episode_round_trips_through_mcap(recorded):
     times = np.concatenate([[0.0]] + [s.next_info["sample_times_s"] for s in capture.steps])
     np.testing.assert_array_equal(episode.series["wrench"].stamps_ns, [stamp_ns(t) for t in times])
     meta = episode.metadata
-    assert meta["connector"] == "te_mini_umnl_6" and meta["seed"] == 5 and meta["controller"] == "scripted"
+    assert meta["connector"] == "te_mini_umnl_6" and meta["seed"] == 5 and meta["driver"] == "scripted"
     assert meta["outcome"] == ("success" if result.success else "failure")
     assert meta["termination_reason"] == result.termination_reason
     assert set(meta["randomization"]) >= {"socket_offset_m", "grasp_across_m", "grasp_tilt_rad"}
@@ -284,7 +284,7 @@ def test_episode_workers_start_on_one_torch_thread_and_the_caller_keeps_its_sett
     assert os.environ["OMP_NUM_THREADS"] == "4" and "MKL_NUM_THREADS" not in os.environ
 
 
-def test_collector_refuses_to_resume_a_run_with_another_controller_or_simulator(tmp_path):
+def test_collector_refuses_to_resume_a_run_with_another_driver_or_simulator(tmp_path):
     from click.testing import CliRunner
 
     from cdp_data.collect_cli import main as collect_main
@@ -296,7 +296,7 @@ def test_collector_refuses_to_resume_a_run_with_another_controller_or_simulator(
     before = episode.read_bytes()
     softer = tmp_path / "sim.toml"
     softer.write_text("[physics]\ngrasp_tilt_stiffness_nm_per_rad = 0.1\n")
-    for extra, problem in ((["--controller", "scripted:align_gain=0.4"], "recorded with controller 'scripted', not"),
+    for extra, problem in ((["--driver", "scripted:align_gain=0.4"], "recorded with driver 'scripted', not"),
                            (["--config", str(softer)], "recorded with other simulator settings")):
         result = CliRunner().invoke(collect_main, [*args, "--episodes", "2", *extra])
         errors = [line for line in result.output.splitlines() if "error" in line]

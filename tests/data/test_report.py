@@ -24,7 +24,7 @@ def stamp(t_s: float) -> int:
 
 
 def write_episode(path: Path, times_s, fz, *, outcome: str | None = "success", reason: str | None = None,
-                  connector: str = "c1", controller: str = "ctl", tcp_z=None, phases=None, frames: int = 0,
+                  connector: str = "c1", driver: str = "ctl", tcp_z=None, phases=None, frames: int = 0,
                   wrench: bool = True, flush_interval_s: float = 1.0) -> Path:
     """A hand-made episode: Fz at the given times (other wrench axes 0), TCP z, and optionally images,
     actions, target poses and phase labels at ``frames`` evenly spaced policy steps."""
@@ -48,7 +48,7 @@ def write_episode(path: Path, times_s, fz, *, outcome: str | None = "success", r
             if phases is not None:
                 w.write("phase", ros2.string(phases[k]), stamp(t))
     if outcome is not None:
-        w.add_metadata(EPISODE_METADATA, {"connector": connector, "controller": controller, "seed": "7",
+        w.add_metadata(EPISODE_METADATA, {"connector": connector, "driver": driver, "seed": "7",
                                           "outcome": outcome, "termination_reason": reason or outcome})
     return w.finish()
 
@@ -88,7 +88,7 @@ def test_episode_metrics_match_hand_computed_values(hand_run):
 
 def test_group_metrics_match_hand_computed_values(hand_run):
     episodes = [metrics_of(hand_run / f"{name}.mcap") for name in "abcd"]
-    c1, c2 = group_metrics(episodes, ("connector", "controller"))
+    c1, c2 = group_metrics(episodes, ("connector", "driver"))
     assert c1.key == ("c1", "ctl") and (c1.episodes, c1.successes, c1.unknown) == (3, 2, 0)
     assert c1.success_rate == 2 / 3
     assert (c1.completion_time_s.mean, c1.completion_time_s.std, c1.completion_time_s.n) == (3.0, math.sqrt(2), 2)

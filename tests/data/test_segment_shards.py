@@ -26,7 +26,7 @@ from cdp_sim.rollout import run_episode
 
 
 class Hover:
-    """A controller that never moves: the plug never touches the socket."""
+    """A driver that never moves: the plug never touches the socket."""
 
     name = "hover"
 

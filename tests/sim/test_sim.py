@@ -7,7 +7,7 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 from cdp_sim.connectors import load_connector
-from cdp_sim.demonstrator import PHASES, ScriptedDemonstrator, make_scripted_controller
+from cdp_sim.demonstrator import PHASES, ScriptedDemonstrator, make_scripted_driver
 from cdp_sim.env import InsertionEnv
 from cdp_sim.rollout import run_episode
 from tests.conftest import still_config
@@ -159,7 +159,7 @@ def test_perturbed_demonstrator_records_its_own_action_and_still_inserts():
     runs = []
     for seed in (3, 3):
         sent = Sent()
-        result = run_episode(env, make_scripted_controller(env, "perturbation_std_m=0.0003"), seed, [sent])
+        result = run_episode(env, make_scripted_driver(env, "perturbation_std_m=0.0003"), seed, [sent])
         runs.append((result, sent.applied))
     env.close()
     (result, applied), (_, again) = runs
@@ -171,13 +171,13 @@ def test_perturbed_demonstrator_records_its_own_action_and_still_inserts():
     assert all(np.array_equal(a[0], b[0]) for a, b in zip(applied, again, strict=True))
 
 
-def test_scripted_controller_argument_overrides_its_config():
+def test_scripted_driver_argument_overrides_its_config():
     env = InsertionEnv("te_mini_umnl_4", still_config())
-    demo = make_scripted_controller(env, "perturbation_std_m=0.0002,align_gain=0.4")
+    demo = make_scripted_driver(env, "perturbation_std_m=0.0002,align_gain=0.4")
     assert (demo.cfg.perturbation_std_m, demo.cfg.align_gain) == (0.0002, 0.4)
     for bad in ("stiffness=3", "align_gain", "align_gain=fast", "perturbation_std_m=-1"):
         with pytest.raises(ValueError):
-            make_scripted_controller(env, bad)
+            make_scripted_driver(env, bad)
     env.close()
 
 
@@ -268,7 +268,7 @@ def test_demonstrator_can_centre_the_tilted_tip_instead_of_the_upright_one():
     env = InsertionEnv("te_mini_umnl_4", SimConfig(physics=PhysicsConfig(grasp_tilt_stiffness_nm_per_rad=0.1)))
 
     def tip_error_in_alignment(argument):
-        demo = make_scripted_controller(env, argument)
+        demo = make_scripted_driver(env, argument)
         obs, info = env.reset(seed=4)
         demo.reset(obs, info)
         errors = []
@@ -286,7 +286,7 @@ def test_demonstrator_can_centre_the_tilted_tip_instead_of_the_upright_one():
     actual_success, actual_error = tip_error_in_alignment("align_actual_tip=true")
     assert actual_success and actual_error < 0.5 * upright_error, (upright_error, actual_error)
     with pytest.raises(ValueError, match="needs a JSON value"):
-        make_scripted_controller(env, "align_actual_tip=yes")
+        make_scripted_driver(env, "align_actual_tip=yes")
 
 
 def test_demonstrator_standing_the_plug_upright_in_the_socket_frees_a_wedged_plug_sooner():
@@ -297,7 +297,7 @@ def test_demonstrator_standing_the_plug_upright_in_the_socket_frees_a_wedged_plu
     env = InsertionEnv("te_mini_umnl_4", SimConfig(physics=PhysicsConfig(grasp_tilt_stiffness_nm_per_rad=0.1)))
 
     def insertion_time_after_drift(argument):
-        demo = make_scripted_controller(env, argument)
+        demo = make_scripted_driver(env, argument)
         obs, info = env.reset(seed=0)
         demo.reset(obs, info)
         drifted = 0

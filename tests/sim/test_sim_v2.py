@@ -20,7 +20,7 @@ from cdp_sim.config import (
     shipped_profile_names,
 )
 from cdp_sim.connectors import load_connector
-from cdp_sim.demonstrator import ScriptedDemonstrator, make_scripted_controller
+from cdp_sim.demonstrator import ScriptedDemonstrator, make_scripted_driver
 from cdp_sim.env import InsertionEnv
 from cdp_sim.errors import ConfigError
 from cdp_sim.latch import Latch
@@ -58,7 +58,7 @@ def test_v2_is_a_shipped_profile_for_the_simulator_and_the_demonstrator():
     assert cfg.task.success == "latched" and cfg.latch.detent_force_n > 0
     assert np.isfinite(cfg.task.lateral_force_limit_n) and np.isfinite(cfg.physics.grasp_roll_stiffness_nm_per_rad)
     env = InsertionEnv("te_mini_umnl_6", cfg)
-    demonstrator = make_scripted_controller(env, "v2,perturbation_std_m=0.0003")
+    demonstrator = make_scripted_driver(env, "v2,perturbation_std_m=0.0003")
     assert demonstrator.cfg.approach_speed_m_s < 0.01 and not demonstrator.cfg.follow_in_hand_slip
     assert demonstrator.cfg.perturbation_std_m == 0.0003  # overrides after the profile
     assert env.observation_space["wrist_rgb"].shape == (96, 96, 3)  # cropped to the connector region
@@ -74,7 +74,7 @@ def test_unknown_profile_and_a_profile_after_overrides_are_refused_in_one_line(t
     with pytest.raises(ConfigError, match="file not found"):
         load_sim_config(tmp_path / "v2.toml")  # a path is never taken for a profile name
     with pytest.raises(ValueError, match="a settings profile may only come first"):
-        make_scripted_controller(InsertionEnv("te_mini_umnl_4"), "perturbation_std_m=0.0003,v2")
+        make_scripted_driver(InsertionEnv("te_mini_umnl_4"), "perturbation_std_m=0.0003,v2")
 
 
 def test_latched_success_without_a_latch_is_a_config_error(tmp_path):
@@ -110,7 +110,7 @@ def test_success_is_latched_not_depth_alone():
     stiff = replace(v2, latch=replace(v2.latch, detent_force_n=40.0, detent_travel_m=0.0004),
                     task=replace(v2.task, t_max_s=22.0))
     env = InsertionEnv("te_mini_umnl_4", stiff)
-    result = run_episode(env, make_scripted_controller(env, "v2"), 500_000)
+    result = run_episode(env, make_scripted_driver(env, "v2"), 500_000)
     depth = -env.data.xpos[env._ids["plug"], 2]
     assert not result.success and not result.latched and result.termination_reason == "timeout"
     assert depth >= env.layout.mating_depth_m - v2.task.success_depth_margin_m
@@ -120,7 +120,7 @@ def test_success_is_latched_not_depth_alone():
 def test_v2_demo_lasts_like_a_real_insertion_and_the_wrench_feels_the_latch():
     cfg = load_sim_config("v2")
     env = InsertionEnv("te_mini_umnl_4", cfg)
-    result = run_episode(env, make_scripted_controller(env, "v2"), 500_001)
+    result = run_episode(env, make_scripted_driver(env, "v2"), 500_001)
     assert result.success and result.latched
     assert result.steps >= 80 and result.phases.count("insertion") >= 10 * 8
     # The detent and 4 pins' drag (2.5 + 0.4 N) are pushed through on top of the press.
@@ -199,7 +199,7 @@ def test_demonstrator_keeps_its_reset_pose_unless_told_to_follow_in_hand_slip():
     slipped = {**info, "privileged": {**info["privileged"], "mated_tcp_z_m": info["privileged"]["mated_tcp_z_m"] - 1e-3,
                                       "aligned_tcp_xy_m": [0.001, 0.002]}}
     for follow, expected in ((True, slipped), (False, info)):
-        demonstrator = make_scripted_controller(env, f"follow_in_hand_slip={'true' if follow else 'false'}")
+        demonstrator = make_scripted_driver(env, f"follow_in_hand_slip={'true' if follow else 'false'}")
         demonstrator.reset(obs, info)
         demonstrator.act(obs, slipped)
         assert demonstrator._mated_z == expected["privileged"]["mated_tcp_z_m"]
@@ -253,8 +253,8 @@ def test_demonstrator_taught_for_the_grasp_centres_the_tilted_tip_it_started_wit
     env = InsertionEnv("te_mini_umnl_4", cfg)
     obs, info = env.reset(seed=0)
     truth = info["privileged"]
-    upright = make_scripted_controller(env, None)
-    taught = make_scripted_controller(env, "align_grasped_tip=true")
+    upright = make_scripted_driver(env, None)
+    taught = make_scripted_driver(env, "align_grasped_tip=true")
     for demonstrator in (upright, taught):
         demonstrator.reset(obs, info)
     assert np.allclose(upright._aligned_xy, truth["aligned_tcp_xy_m"])

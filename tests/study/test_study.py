@@ -32,14 +32,14 @@ def test_quick_study_runs_every_stage_resumes_and_feeds_the_notebook(tmp_path, m
     assert all(state["stages"][s]["done"] for s in STAGES)
     # Early stopping: the in-domain policies are evaluated at their best validation epoch; the one-demo
     # fine-tune has no validation split and says it falls back to its last epoch.
-    controllers = {json.loads((tmp_path / "study" / "eval" / name / "index.json").read_text())["episodes"][0]
-                   ["controller"] for name in ("vision", "vision+force+tactile")}
-    assert all(c.endswith("/best_checkpoint") for c in controllers), controllers
+    drivers = {json.loads((tmp_path / "study" / "eval" / name / "index.json").read_text())["episodes"][0]
+                 ["driver"] for name in ("vision", "vision+force+tactile")}
+    assert all(c.endswith("/best_checkpoint") for c in drivers), drivers
     assert any("no validation split" in line and "finetune" in line for line in lines)
     demo = read_episode(next((tmp_path / "study" / "demos").glob("*.mcap")))
-    assert demo.metadata["controller"] == ("scripted:perturbation_std_m=0.0003,align_actual_tip=true,"
+    assert demo.metadata["driver"] == ("scripted:perturbation_std_m=0.0003,align_actual_tip=true,"
                                            "upright_in_socket_m=0.0016")  # DART demos
-    assert demo.metadata["controller_config"]["perturbation_std_m"] == 0.0003
+    assert demo.metadata["driver_config"]["perturbation_std_m"] == 0.0003
     # The study's simulator settings reach every episode, and the pose loss only the policy that reads tactile.
     rollout = read_episode(next((tmp_path / "study" / "eval" / "vision").glob("*.mcap")))
     for episode in (demo, rollout):
@@ -61,12 +61,12 @@ def test_quick_study_runs_every_stage_resumes_and_feeds_the_notebook(tmp_path, m
     ablated = json.loads((tmp_path / "study" / "ablation" / "vision+force+tactile_zero_tactile" / "index.json")
                          .read_text())["episodes"]
     assert {r["connector"] for r in ablated} == set(IN_DOMAIN)
-    assert all(r["controller"].endswith("?zero=tactile") for r in ablated)
+    assert all(r["driver"].endswith("?zero=tactile") for r in ablated)
     # Every policy once more with the paper's 8 steps per chunk, beside the study's 1.
     assert set(summary["replanning"]) == set(summary["in_domain"])
     assert set(summary["replanning"]["vision"]) == {"1", "8"}
     replanned = json.loads((tmp_path / "study" / "replanning" / "vision" / "index.json").read_text())["episodes"]
-    assert all(r["controller"].endswith("?action_steps=8") for r in replanned)
+    assert all(r["driver"].endswith("?action_steps=8") for r in replanned)
     # DAgger: the contact-sensing policies drive, the expert labels, and they train on from their best epoch.
     assert set(summary["dagger"]) == {"rollouts_per_connector", "epochs", "vision+force", "vision+force+tactile"}
     assert set(summary["dagger"]["vision+force"]) == {"eval", "rounds"}
@@ -74,7 +74,7 @@ def test_quick_study_runs_every_stage_resumes_and_feeds_the_notebook(tmp_path, m
     for name in ("vision+force", "vision+force+tactile"):
         rolled = json.loads((tmp_path / "study" / "dagger" / name / "rollouts" / "index.json").read_text())["episodes"]
         assert {r["connector"] for r in rolled} == set(IN_DOMAIN)
-        assert all(r["controller"].startswith("dagger:") and r["controller"].endswith(
+        assert all(r["driver"].startswith("dagger:") and r["driver"].endswith(
             "/best_checkpoint?expert=align_actual_tip=true&expert=upright_in_socket_m=0.0016"
             "&expert=upright_in_socket_m=0.0005") for r in rolled)  # the stage's override after the demos'
         # It trains on the study's demo dataset, linked rather than segmented again, and its rollouts.
@@ -131,7 +131,7 @@ def test_quick_study_runs_every_stage_resumes_and_feeds_the_notebook(tmp_path, m
         assert (work / "policy" / "checkpoint" / "model.safetensors").stat().st_mtime_ns == mtime
         rolled = json.loads((work / "round2" / "rollouts" / "index.json").read_text())["episodes"]
         assert {r["seed"] for r in rolled} == {410_000}
-        assert all(r["controller"].startswith(f"dagger:{work / 'policy'}") for r in rolled)
+        assert all(r["driver"].startswith(f"dagger:{work / 'policy'}") for r in rolled)
         round1, round2 = (json.loads((d / "dataset" / "manifest.json").read_text())["episodes"]
                           for d in (work, work / "round2"))
         assert round2[:len(round1)] == round1

@@ -24,7 +24,7 @@ from cdp_train import cli as train_cli
 from cdp_train import train as train_module
 from cdp_train.checkpoint import load_policy
 from cdp_train.configuration import PolicyConfig, PolicyConfigError
-from cdp_train.runner import make_policy_controller
+from cdp_train.runner import make_policy_driver
 from cdp_train.train import TrainConfig, TrainingError, train
 
 TINY = (("vit_hidden_dim", 32), ("vit_num_layers", 1), ("vit_num_heads", 2), ("vit_mlp_dim", 32),
@@ -311,9 +311,9 @@ def test_zeroing_an_input_the_policy_does_not_read_is_an_error(finished_run):
     run, _ = finished_run
     with pytest.raises(ValueError, match=r"^zero=tactile: the policy in .* was trained without tactile "
                                          r"\(modalities force\), so zeroing it would change nothing"):
-        make_policy_controller(None, f"{run}?zero=force,tactile")
-    assert make_policy_controller(None, f"{run}?zero=force").runner.zeroed == {"force"}
-    result = CliRunner().invoke(collect_main, ["--controller", f"policy:{run}?zero=tactile", "--episodes", "1",
+        make_policy_driver(None, f"{run}?zero=force,tactile")
+    assert make_policy_driver(None, f"{run}?zero=force").runner.zeroed == {"force"}
+    result = CliRunner().invoke(collect_main, ["--driver", f"policy:{run}?zero=tactile", "--episodes", "1",
                                                "--out", str(run.parent / "rollouts")])
     assert result.exit_code == 2 and "zero=tactile: the policy in" in result.output, result.output
 

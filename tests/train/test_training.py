@@ -199,26 +199,26 @@ def test_runner_plans_a_chunk_every_n_action_steps_and_finishes_an_episode(datas
     from cdp_train import runner
 
     monkeypatch.setattr(runner, "load_policy", lambda directory: policy)
-    driver = runner.make_policy_controller(env, f"{tmp_path / 'run'}?zero=force&action_steps=3")
+    driver = runner.make_policy_driver(env, f"{tmp_path / 'run'}?zero=force&action_steps=3")
     assert (driver.runner.action_steps, driver.runner.zeroed) == (3, frozenset({"force"}))
     calls.clear()
     replanned = run_episode(env, driver, seed=3)
     assert len(calls) == -(-replanned.steps // 3)
     for bad in ("zero=vision", "action_steps=0", "action_steps=16", "action_steps=two", "steps=2"):
         with pytest.raises(ValueError):
-            runner.make_policy_controller(env, f"{tmp_path / 'run'}?{bad}")
+            runner.make_policy_driver(env, f"{tmp_path / 'run'}?{bad}")
 
 
 def test_policy_rollouts_are_recorded_like_demos(dataset, tmp_path):
     from cdp_data.collect_cli import main as collect_main
 
     train(_config(dataset, tmp_path / "run", epochs=1))
-    result = CliRunner().invoke(collect_main, ["--controller", f"policy:{tmp_path / 'run'}", "--episodes", "1",
+    result = CliRunner().invoke(collect_main, ["--driver", f"policy:{tmp_path / 'run'}", "--episodes", "1",
                                                "--connector", "usb_a", "--out", str(tmp_path / "rollouts")])
     assert result.exit_code == 0, result.output
     episode = read_episode(tmp_path / "rollouts" / "usb_a_s000000.mcap")
-    assert episode.metadata["controller"] == f"policy:{tmp_path / 'run'}"
-    assert len(episode.metadata["controller_config_hash"]) == 16
+    assert episode.metadata["driver"] == f"policy:{tmp_path / 'run'}"
+    assert len(episode.metadata["driver_config_hash"]) == 16
     assert np.isfinite(episode.series["action"].values).all()
 
 
@@ -226,17 +226,17 @@ def test_a_resumed_collection_refuses_a_policy_retrained_under_the_same_path(dat
     from cdp_data.collect_cli import main as collect_main
 
     run, out = tmp_path / "run", tmp_path / "rollouts"
-    args = ["--controller", f"policy:{run}", "--episodes", "1", "--connector", "usb_a", "--out", str(out)]
+    args = ["--driver", f"policy:{run}", "--episodes", "1", "--connector", "usb_a", "--out", str(out)]
     train(_config(dataset, run, epochs=1))
     assert CliRunner().invoke(collect_main, args).exit_code == 0
     episode = out / "usb_a_s000000.mcap"
-    recorded = read_episode(episode).metadata["controller_config"]["weights"]
+    recorded = read_episode(episode).metadata["driver_config"]["weights"]
     assert recorded == weights_digest(run / "checkpoint")
     shutil.rmtree(run)
     train(_config(dataset, run, epochs=1, seed=1))  # other weights, the same path, in the same process
     result = CliRunner().invoke(collect_main, args)
     assert result.exit_code == 2 and result.stdout == ""
-    assert result.stderr == (f"cdp-collect: error: {episode}: controller 'policy:{run}' acts otherwise than when "
+    assert result.stderr == (f"cdp-collect: error: {episode}: driver 'policy:{run}' acts otherwise than when "
                              f"this episode was recorded (config.weights \"{recorded}\" -> "
                              f"\"{weights_digest(run / 'checkpoint')}\"); record this run into another --out\n")
 
@@ -249,11 +249,11 @@ def test_dagger_rollouts_record_the_experts_labels_while_the_policy_drives(datas
     train(_config(dataset, tmp_path / "run", epochs=1))
     rollouts = tmp_path / "rollouts"
     spec = f"dagger:{tmp_path / 'run'}?expert=align_actual_tip=true"
-    result = CliRunner().invoke(collect_main, ["--controller", spec, "--episodes", "1", "--seed", "200000",
+    result = CliRunner().invoke(collect_main, ["--driver", spec, "--episodes", "1", "--seed", "200000",
                                                "--connector", "te_mini_umnl_6", "--out", str(rollouts)])
     assert result.exit_code == 0, result.output
     episode = read_episode(rollouts / "te_mini_umnl_6_s200000.mcap")
-    assert episode.metadata["controller_config"]["expert"]["align_actual_tip"] is True
+    assert episode.metadata["driver_config"]["expert"]["align_actual_tip"] is True
     labels = episode.series["action"].values
     # The expert labels the approach with its own descent; the robot moved as the untrained policy said.
     approach = labels[np.array(episode.labels["phase"].values) == "approach"]
@@ -262,7 +262,7 @@ def test_dagger_rollouts_record_the_experts_labels_while_the_policy_drives(datas
     executed = np.diff(episode.series["target_pose"].values, axis=0)
     assert executed.shape == labels.shape and not np.allclose(executed, labels, atol=1e-5)
     with pytest.raises(ValueError, match="perturbation_std_m has no effect"):
-        runner.make_dagger_controller(InsertionEnv("te_mini_umnl_6", SimConfig()),
+        runner.make_dagger_driver(InsertionEnv("te_mini_umnl_6", SimConfig()),
                                       f"{tmp_path / 'run'}?expert=perturbation_std_m=0.001")
 
 
