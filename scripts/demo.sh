@@ -9,9 +9,9 @@ bash scripts/setup_env.sh
 
 out=runs/demo
 connector=te_umnl_15
-demos=100
+demos=200
 eval_episodes=20
-eval_seed=550000  # development seeds (cdp_sim/seeds.py), none of them used to choose the recipe
+eval_seed=550000  # development seeds (cdp_sim/seeds.py); the recipe was chosen on 500000..500019
 bin=.venv/bin
 
 step() { printf '\n[demo %s] %s\n' "$(date +%T)" "$*"; }
@@ -29,11 +29,12 @@ if [ -f "$out/policy/train_config.json" ]; then
   resume=(--resume)  # cdp-train refuses a started run without it; a finished one it leaves as it is
 fi
 "$bin/cdp-train" --dataset "$out/dataset" --modalities vision,force,tactile --preset cpu \
-    --epochs 20 --batch-size 32 --seed 0 \
+    --epochs 10 --batch-size 32 --seed 0 \
     --set prediction_type=sample --set lr=3e-4 --set n_action_steps=1 --set tactile_dropout=0.5 \
     --out "$out/policy" "${resume[@]}"
 
-step "4/5 closed-loop evaluation: $eval_episodes episodes on development seeds $eval_seed..$((eval_seed + eval_episodes - 1))"
+last_eval_seed=$((eval_seed + eval_episodes - 1))
+step "4/5 closed-loop evaluation: $eval_episodes episodes on development seeds $eval_seed..$last_eval_seed"
 "$bin/cdp-collect" --driver "policy:$out/policy" --connector "$connector" --episodes "$eval_episodes" \
     --seed "$eval_seed" --workers 2 --out "$out/eval"
 
@@ -44,7 +45,8 @@ import csv
 import sys
 
 rows = list(csv.DictReader(open(sys.argv[1], newline="")))
-shown = next((r for r in rows if r["outcome"] == "success" and r["rrd"]), next((r for r in rows if r["rrd"]), None))
+recorded = [r for r in rows if r.get("rrd")]
+shown = next((r for r in recorded if r["outcome"] == "success"), recorded[0] if recorded else None)
 print(shown["rrd"] if shown else "")
 EOF
 )
