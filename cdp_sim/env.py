@@ -4,8 +4,9 @@ Actions are (dx, dy, dz) increments in metres to the hybrid controller's virtual
 policy step; between them the controller and the F/T run at ``controller_rate_hz``. Observations
 are what the real cell sees: wrist RGB, both tactile pads (image and gel indentation), the tared
 wrist wrench, the measured TCP position and the virtual target. ``info["privileged"]`` carries
-the sim-only truth (aligned pose, socket position, the plug's pose in hand) for the scripted
-demonstrator, for tests and for auxiliary training targets.
+the sim-only truth (aligned pose, socket position, the plug's pose in hand and, where the grasp can
+slip, how far it has slipped and the force at which it slips) for the scripted demonstrator, for tests,
+for recorded ground truth and for auxiliary training targets.
 """
 
 from __future__ import annotations
@@ -171,7 +172,7 @@ class InsertionEnv(gym.Env):
         self.ft.tare(self.ft.measure(raw[settle_ticks // 2:], rng))
         self._time_s = 0.0
         obs = self._observe(self.ft.measure(raw[-1], rng))
-        info = {"time_s": 0.0, "success": False, "termination_reason": None, "latched": False, "seed": seed,
+        info = {"time_s": 0.0, "success": False, "termination_reason": None, **self._latch_state(), "seed": seed,
                 "draw": self.draw.as_dict(), "privileged": dict(self._privileged),
                 "connector": self.spec_connector.name, "sensor_frames": self.sensor_frames()}
         return obs, info
@@ -228,9 +229,17 @@ class InsertionEnv(gym.Env):
         in_hand_pos, in_hand_rot = self._plug_in_gripper()
         in_hand_quat = np.empty(4)
         mujoco.mju_mat2Quat(in_hand_quat, in_hand_rot.ravel())
-        return {"socket_xy_m": socket_xy.tolist(), "aligned_tcp_xy_m": aligned_xy.tolist(),
-                "mated_tcp_z_m": float(mated_z), "plug_tip_m": self._tip_true().tolist(),
-                "plug_in_gripper_m": in_hand_pos.tolist(), "plug_in_gripper_quat_wxyz": in_hand_quat.tolist()}
+        truth = {"socket_xy_m": socket_xy.tolist(), "aligned_tcp_xy_m": aligned_xy.tolist(),
+                 "mated_tcp_z_m": float(mated_z), "plug_tip_m": self._tip_true().tolist(),
+                 "plug_in_gripper_m": in_hand_pos.tolist(), "plug_in_gripper_quat_wxyz": in_hand_quat.tolist()}
+        if self._slip_dofs:  # only where the grasp can slip
+            truth["slip_m"] = self._slip_m()[[0, 2]].tolist()
+            truth["grasp_slip_force_n"] = float(self.model.dof_frictionloss[self._slip_dofs[0]])
+        return truth
+
+    def _latch_state(self) -> dict:
+        """``latched``: whether the latch has clicked in, only where the simulator models one."""
+        return {"latched": self.latch.latched} if self.latch.has_catch else {}
 
     # ----------------------------------------------------------------- stepping
     def step(self, action):
@@ -263,12 +272,11 @@ class InsertionEnv(gym.Env):
         success = reason == "success"
         info = {
             "time_s": self._time_s, "success": success, "termination_reason": reason,
-            "latched": self.latch.latched, "applied_action": applied.astype(np.float32),
+            **self._latch_state(), "applied_action": applied.astype(np.float32),
             "sample_times_s": times, "wrench_samples": wrench.astype(np.float32),
             "tcp_samples": tcp_measured.astype(np.float32),
             "privileged": {**self._privileged, "max_penetration_m": self._max_penetration_m,
-                           "max_wall_penetration_m": self._max_wall_penetration_m,
-                           "slip_m": self._slip_m()[[0, 2]].tolist()},
+                           "max_wall_penetration_m": self._max_wall_penetration_m},
         }
         terminated = reason is not None and reason != "timeout"
         truncated = reason == "timeout"

@@ -20,7 +20,8 @@ class Latch:
         self._catch_depth_m = self.click_depth_m - cfg.detent_travel_m
         self._pin_depth_m = pin_engagement_depth_m
         self._drag_n = cfg.contact_drag_n_per_pin * pins
-        self.enabled = cfg.detent_force_n > 0 or self._drag_n > 0
+        self.has_catch = cfg.detent_force_n > 0  # it can click in (without one, only the contacts drag)
+        self.enabled = self.has_catch or self._drag_n > 0
         self.latched = False
         self._rest_depth_m: float | None = None
 
@@ -42,7 +43,7 @@ class Latch:
             force += self._drag_n * (depth_m - rest) / slip
         else:
             self._rest_depth_m = None
-        if self.cfg.detent_force_n > 0 and not self.latched:
+        if self.has_catch and not self.latched:
             travelled = (depth_m - self._catch_depth_m) / self.cfg.detent_travel_m
             if travelled >= 1.0:
                 self.latched = True
