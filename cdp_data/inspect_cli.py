@@ -27,7 +27,7 @@ from cdp_sim.errors import ConfigError
 
 _RANGES = {"wrench": (("F", "N", "{:.2f}"), ("T", "N m", "{:.3f}")), "tcp_pose": (("", "m", "{:.4f}"),),
            "target_pose": (("", "m", "{:.4f}"),), "action": (("d", "m", "{:.5f}"),),
-           "plug_in_hand": (("", "m", "{:.4f}"),)}
+           "plug_in_hand": (("", "m", "{:.4f}"),), "grasp_slip": (("", "m", "{:.6f}"),)}
 
 
 @click.command()
@@ -80,6 +80,11 @@ def _summary(episode: Episode, settings: RobotSettings, sidecar: dict) -> list[s
                      + (f"  ({described})" if described else ""))
         if key in _RANGES:
             lines += [f"  {'':20s} {part}" for part in _ranges(key, episode.series[key].values)]
+        elif key == "latch":
+            lines.append(f"  {'':20s} {_latch_summary(episode)}")
+        elif key == "grasp_slip_force":
+            lo, hi = episode.series[key].values.min(), episode.series[key].values.max()
+            lines.append(f"  {'':20s} {lo:.2f} N" + (f" to {hi:.2f} N" if hi > lo else ""))
     if episode.recovery:
         lines.append(f"  {'warning' if episode.cut_short else 'note'}: {episode.recovery}")
     lines.append(f"  outcome: {_outcome(episode, settings, sidecar)}")
@@ -104,6 +109,14 @@ def _ranges(key: str, values: np.ndarray) -> list[str]:
                  zip("xyz", values[:, 3 * j:3 * j + 3].min(0), values[:, 3 * j:3 * j + 3].max(0), strict=True)]
         parts.append(", ".join(cells) + f" {unit}")
     return parts
+
+
+def _latch_summary(episode: Episode) -> str:
+    latch = episode.series["latch"]
+    clicked = np.flatnonzero(latch.values)
+    if not clicked.size:
+        return "never clicked in"
+    return f"clicked in at {(latch.stamps_ns[clicked[0]] - episode.start_ns) / 1e9:.2f} s"
 
 
 def _shown(fmt: str, value: float) -> str:

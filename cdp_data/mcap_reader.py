@@ -2,8 +2,9 @@
 
 An episode is a ``.mcap`` file or a rosbag2 bag folder (``cdp_data.bags``). Streams are aligned on
 ``header.stamp`` (the sensor time), not on log time; headerless messages (the demonstrator's phase,
-a robot's outcome) use log time. Each contract stream comes from exactly one channel, and its values
-are turned into the contract's axes and units by the topic map.
+a robot's outcome, the simulator's latch and grasp slip force) use log time. Each contract stream
+comes from exactly one channel, and its values are turned into the contract's axes and units by the
+topic map.
 
 The file is read record by record, each bounded by its own length and checked (chunk CRCs, the
 data-section CRC when written, the summary's CRC, statistics and chunk index against the data).
@@ -40,11 +41,14 @@ from cdp_data.topics import CONTRACT, DEFAULT_TOPIC_MAP, STREAMS, VIEWER_STREAMS
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 RAW_ENCODINGS = {"rgb8": 3, "bgr8": 3, "mono8": 1, "32FC1": 1}
+LABEL_STREAMS = ("phase", "outcome")
+SCALAR_STREAMS = {"latch": np.bool_, "grasp_slip_force": np.float64}  # one value per message, each a ``data`` field
 
 
 @dataclass
 class Series:
-    """A numeric stream: ``values[i]`` was measured at ``stamps_ns[i]``."""
+    """A numeric stream: ``values[i]`` was measured at ``stamps_ns[i]``; n × 3 per vector, or n values of a scalar
+    stream (``SCALAR_STREAMS``)."""
 
     stamps_ns: np.ndarray
     values: np.ndarray
@@ -599,34 +603,45 @@ def _stamp(msg) -> int:
 
 def _add_stream(episode: Episode, key: str, items: list, topic: str, topic_map: TopicMap) -> None:
     path = episode.path
-    if key in ("phase", "outcome"):
+    if key in LABEL_STREAMS or key in SCALAR_STREAMS:  # no header: stamped by log time
         stamps = np.array([m.log_time for m, _ in items], dtype=np.int64)
         _check_stamps(path, topic, stamps)
-        episode.labels[key] = Labels(stamps, [_label(key, d.data) for _, d in items])
-        return
-    nanosec = np.array([int(d.header.stamp.nanosec) for _, d in items])
-    if (nanosec >= 10**9).any():
-        i = int(np.flatnonzero(nanosec >= 10**9)[0])
-        raise EpisodeFileError(path, f"invalid header.stamp on {topic} at message {i} (nanosec {nanosec[i]} >= 10^9)")
-    stamps = np.array([_stamp(d) for _, d in items], dtype=np.int64)
-    _check_stamps(path, topic, stamps)
-    if key.endswith("_image") or key.endswith("_depth"):
-        episode.images[key] = _image_series(path, topic, stamps, [d for _, d in items])
-        return
-    if key == "wrench":
-        values = [(d.wrench.force.x, d.wrench.force.y, d.wrench.force.z,
-                   d.wrench.torque.x, d.wrench.torque.y, d.wrench.torque.z) for _, d in items]
-    elif key in ("tcp_pose", "target_pose", "plug_in_hand"):
-        values = [(d.pose.position.x, d.pose.position.y, d.pose.position.z) for _, d in items]
-    else:  # action
-        values = [(d.vector.x, d.vector.y, d.vector.z) for _, d in items]
-    array = np.array(values, dtype=np.float64)
-    bad = ~np.isfinite(array).all(axis=1)
+        if key in LABEL_STREAMS:
+            episode.labels[key] = Labels(stamps, [_label(key, d.data) for _, d in items])
+            return
+        array = np.array([d.data for _, d in items], dtype=SCALAR_STREAMS[key])
+    else:
+        stamps = _header_stamps(path, topic, [d for _, d in items])
+        if key.endswith("_image") or key.endswith("_depth"):
+            episode.images[key] = _image_series(path, topic, stamps, [d for _, d in items])
+            return
+        array = np.array([_vectors(key, d) for _, d in items], dtype=np.float64)
+    bad = ~np.isfinite(array).reshape(len(array), -1).all(axis=1)
     if bad.any():
         i = int(np.flatnonzero(bad)[0])
         raise EpisodeFileError(path, f"non-finite reading (NaN/inf) on {topic} at message {i} "
                                      f"(stamp {stamps[i] / 1e9:.6f} s)")
     episode.series[key] = Series(stamps, topic_map.to_contract(key, array))
+
+
+def _header_stamps(path: Path, topic: str, msgs: list) -> np.ndarray:
+    nanosec = np.array([int(d.header.stamp.nanosec) for d in msgs])
+    if (nanosec >= 10**9).any():
+        i = int(np.flatnonzero(nanosec >= 10**9)[0])
+        raise EpisodeFileError(path, f"invalid header.stamp on {topic} at message {i} (nanosec {nanosec[i]} >= 10^9)")
+    stamps = np.array([_stamp(d) for d in msgs], dtype=np.int64)
+    _check_stamps(path, topic, stamps)
+    return stamps
+
+
+def _vectors(key: str, msg) -> tuple[float, ...]:
+    """A numeric stream's message as its 3-vectors, one after the other."""
+    if key == "wrench":
+        force, torque = msg.wrench.force, msg.wrench.torque
+        return force.x, force.y, force.z, torque.x, torque.y, torque.z
+    if key in ("tcp_pose", "target_pose", "plug_in_hand"):
+        return msg.pose.position.x, msg.pose.position.y, msg.pose.position.z
+    return msg.vector.x, msg.vector.y, msg.vector.z  # action, grasp_slip
 
 
 def _label(key: str, data) -> str:

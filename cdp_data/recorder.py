@@ -39,8 +39,9 @@ def encode_rgb(image: np.ndarray, fmt: str) -> bytes:
 
 
 class EpisodeRecorder:
-    """Writes observations at the policy rate, the wrench and TCP at the controller rate, the commanded
-    increments and (for the demonstrator) the phase; episode facts go into a metadata record.
+    """Writes observations and the simulator's ground truth at the policy rate, the wrench and TCP at the
+    controller rate, the commanded increments and (for the demonstrator) the phase; episode facts go into a
+    metadata record.
 
     ``driver_digest`` identifies everything the driver reported about itself and ``finish``'s
     ``connector`` the full connector spec: a resumed collection compares both with its own."""
@@ -121,11 +122,19 @@ class EpisodeRecorder:
         self.writer.write("tf", ros2.tf_message(moving), t)
 
     def _write_ground_truth(self, info: dict, t: int) -> None:
-        """The simulator's privileged truth that training may use as a target (never a policy input)."""
+        """The simulator's privileged truth that training may use as a target (never a policy input); each stream
+        only where the simulator models what it holds (the latch, a grasp that can slip)."""
+        w = self.writer
         truth = info.get("privileged", {})
         if "plug_in_gripper_m" in truth:
-            self.writer.write("plug_in_hand", ros2.pose_stamped(t, "gripper", truth["plug_in_gripper_m"],
-                                                                truth["plug_in_gripper_quat_wxyz"]), t)
+            w.write("plug_in_hand", ros2.pose_stamped(t, "gripper", truth["plug_in_gripper_m"],
+                                                      truth["plug_in_gripper_quat_wxyz"]), t)
+        if "latched" in info:
+            w.write("latch", ros2.boolean(info["latched"]), t)
+        if "slip_m" in truth:
+            across, along = truth["slip_m"]  # over the pad surface: the gripper's x and z
+            w.write("grasp_slip", ros2.vector3_stamped(t, "gripper", [across, 0.0, along]), t)
+            w.write("grasp_slip_force", ros2.float64(truth["grasp_slip_force_n"]), t)
 
     def finish(self, result: EpisodeResult, sim_config, connector: ConnectorSpec | None = None) -> Path:
         info = self._reset_info

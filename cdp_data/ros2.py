@@ -124,5 +124,13 @@ def string(text: str):
     return _types()["std_msgs/msg/String"](data=text)
 
 
+def boolean(value: bool):
+    return _types()["std_msgs/msg/Bool"](data=bool(value))
+
+
+def float64(value: float):
+    return _types()["std_msgs/msg/Float64"](data=float(value))
+
+
 def serialize(message) -> bytes:
     return bytes(typestore().serialize_cdr(message, message.__msgtype__))

@@ -68,6 +68,16 @@ CONTRACT: dict[str, TopicSpec] = {s.key: s for s in (
               "scripted demonstrator's phase (no header: stamped by log time)"),
     TopicSpec("plug_in_hand", "/sim/plug_in_hand", ("geometry_msgs/msg/PoseStamped",), "policy", False,
               "sim ground truth, absent from real bags: the plug tip's pose in the gripper frame, m"),
+    TopicSpec("latch", "/sim/latch", ("std_msgs/msg/Bool",), "policy", False,
+              "sim ground truth, only where the simulator models a latch: whether it has clicked in (no header: "
+              "stamped by log time)"),
+    TopicSpec("grasp_slip", "/sim/grasp/slip", ("geometry_msgs/msg/Vector3Stamped",), "policy", False,
+              "sim ground truth, only where the grasp can slip: how far the housing has slid over the gels since "
+              "the grasp, in the gripper frame (x across the pads, z along the finger, y = 0), m"),
+    TopicSpec("grasp_slip_force", "/sim/grasp/slip_force", ("std_msgs/msg/Float64",), "policy", False,
+              "sim ground truth, only where the grasp can slip: the force along the pads at which the housing "
+              "slips over the gels (friction x the episode's grip force, both pads), N (no header: stamped by log "
+              "time)"),
 )}
 
 # Streams a robot's bag may carry and a sim log never writes.
@@ -119,6 +129,7 @@ _VECTOR_PARTS: dict[str, tuple[tuple[str, dict[str, float]], ...]] = {
     "wrench": (("force", FORCE_UNITS), ("torque", TORQUE_UNITS)),
     **{key: (("position", LENGTH_UNITS),) for key in ("tcp_pose", "target_pose", "plug_in_hand")},
     "action": (("increment", LENGTH_UNITS),),
+    "grasp_slip": (("slip", LENGTH_UNITS),),
 }
 
 

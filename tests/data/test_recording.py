@@ -4,6 +4,7 @@ import signal
 import subprocess
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -15,9 +16,13 @@ from cdp_data.mcap_reader import read_episode
 from cdp_data.mcap_writer import EpisodeWriter
 from cdp_data.recorder import EpisodeRecorder, stamp_ns
 from cdp_data.topics import CONTRACT, ROBOT_STREAMS, VIEWER_STREAMS, load_topic_map
-from cdp_sim.demonstrator import ScriptedDemonstrator
+from cdp_sim.config import load_sim_config
+from cdp_sim.demonstrator import ScriptedDemonstrator, make_scripted_driver
 from cdp_sim.env import InsertionEnv
 from cdp_sim.rollout import Transition, run_episode
+
+# The sim truth of mechanisms simulator v1 does not model: the latch, and a grasp that can slip.
+V2_TRUTH_STREAMS = ("latch", "grasp_slip", "grasp_slip_force")
 
 
 class Capture:
@@ -42,6 +47,24 @@ def recorded(tmp_path_factory):
     result = run_episode(env, ScriptedDemonstrator(env.cfg.controller), 5, observers=[recorder, capture])
     recorder.finish(result, env.cfg)
     return path, capture, result
+
+
+def _record_v2(path: Path, seed: int, t_max_s: float | None = None):
+    cfg = load_sim_config("v2")
+    if t_max_s is not None:
+        cfg = replace(cfg, task=replace(cfg.task, t_max_s=t_max_s))
+    env = InsertionEnv("te_mini_umnl_6", cfg)
+    recorder, capture = EpisodeRecorder(path, "scripted:v2"), Capture()
+    result = run_episode(env, make_scripted_driver(env, "v2"), seed, observers=[recorder, capture])
+    recorder.finish(result, cfg)
+    env.close()
+    return path, capture, result
+
+
+@pytest.fixture(scope="module")
+def recorded_v2(tmp_path_factory):
+    """One whole simulator-v2 scripted episode (latched at its end), with the observations it was made from."""
+    return _record_v2(tmp_path_factory.mktemp("rec_v2") / "episode.mcap", 500_000)
 
 
 def test_episode_round_trips_through_mcap(recorded):
@@ -102,7 +125,8 @@ def test_an_independent_ros2_reader_deserializes_every_message(recorded):
             typestore.register(get_types_from_msg(connection.msgdef.data, connection.msgtype))
             assert connection.ext.offered_qos_profiles, connection.topic
         topics = {c.topic for c in reader.connections}
-        assert topics == {s.topic for s in (*CONTRACT.values(), *VIEWER_STREAMS.values(), ROBOT_STREAMS["outcome"])}
+        written = [s for key, s in CONTRACT.items() if key not in V2_TRUTH_STREAMS]
+        assert topics == {s.topic for s in (*written, *VIEWER_STREAMS.values(), ROBOT_STREAMS["outcome"])}
         for connection, _, raw in reader.messages():
             message = typestore.deserialize_cdr(raw, connection.msgtype)
             assert message.__msgtype__ == connection.msgtype
@@ -110,6 +134,43 @@ def test_an_independent_ros2_reader_deserializes_every_message(recorded):
     episode = read_episode(recorded[0])
     ours = sum(len(s.values) for s in episode.series.values()) + sum(len(s) for s in episode.images.values())
     assert count == ours + len(episode.labels["phase"].values) > 1000
+
+
+def test_v2_episode_records_the_latch_and_the_grasp_per_observation(recorded_v2):
+    path, capture, result = recorded_v2
+    episode = read_episode(path)
+    infos = [capture.reset[1]] + [s.next_info for s in capture.steps]
+    observed = episode.images["wrist_image"].stamps_ns
+    for key in V2_TRUTH_STREAMS:
+        np.testing.assert_array_equal(episode.series[key].stamps_ns, observed)  # one per observation
+    # The latch clicks in once, at the end of a latched demo, and never opens again.
+    latch = episode.series["latch"].values
+    assert result.success and result.latched and episode.metadata["latched"] is True
+    assert latch.tolist() == [info["latched"] for info in infos]
+    assert not latch[0] and latch[-1] and np.all(np.diff(latch.astype(int)) >= 0)
+    # The slip over the pad surface (the gripper's x and z), as the simulator had it at each observation.
+    slip = episode.series["grasp_slip"].values
+    np.testing.assert_array_equal(slip[:, [0, 2]], [info["privileged"]["slip_m"] for info in infos])
+    assert not slip[:, 1].any() and np.abs(slip).max() > 0
+    # The force at which it slips: the profile's, scaled by the episode's drawn grip force, all episode long.
+    meta = episode.metadata
+    drawn = meta["sim_config"]["physics"]["grasp_slip_force_n"] * meta["randomization"]["grip_force_scale"]
+    np.testing.assert_allclose(episode.series["grasp_slip_force"].values, drawn, rtol=1e-12)
+    assert meta["randomization"]["grip_force_scale"] != 1.0
+
+
+def test_v1_episode_has_no_latch_or_grasp_slip_streams(recorded):
+    episode = read_episode(recorded[0])
+    assert not any(episode.has(key) for key in V2_TRUTH_STREAMS)
+    _, info0 = recorded[1].reset
+    assert "latched" not in info0 and "slip_m" not in info0["privileged"]
+
+
+def test_same_seed_writes_the_same_v2_file(tmp_path):
+    first, _, _ = _record_v2(tmp_path / "a.mcap", 500_001, t_max_s=0.5)
+    second, _, _ = _record_v2(tmp_path / "b.mcap", 500_001, t_max_s=0.5)
+    assert read_episode(first).has("latch")
+    assert first.read_bytes() == second.read_bytes()
 
 
 def _write_foreign_bag(directory: Path) -> Path:
@@ -256,6 +317,20 @@ def test_inspect_cli_prints_one_error_line_and_exits_nonzero(recorded, tmp_path)
     errors = [line for line in result.output.splitlines() if "error" in line]
     assert errors == [f"cdp-inspect: error: {bad}: empty file (0 bytes)"]
     assert "Traceback" not in result.output
+
+
+def test_inspect_cli_summarizes_the_latch_and_the_grasp(recorded_v2):
+    from click.testing import CliRunner
+
+    from cdp_data.inspect_cli import main as inspect_main
+
+    path, _, result = recorded_v2
+    output = CliRunner().invoke(inspect_main, [str(path)]).output
+    lines = output.splitlines()
+    for key in V2_TRUTH_STREAMS:
+        assert any(line.split()[:2] == [key, CONTRACT[key].topic] for line in lines), key
+    assert f"clicked in at {result.duration_s:.2f} s" in output
+    assert f"{read_episode(path).series['grasp_slip_force'].values[0]:.2f} N" in output
 
 
 def test_parallel_workers_record_the_same_files_as_one_process(tmp_path):
