@@ -15,7 +15,7 @@ from cdp_data.errors import EpisodeFileError, TopicMapError
 from cdp_data.mcap_reader import read_episode
 from cdp_data.mcap_writer import EpisodeWriter
 from cdp_data.recorder import EpisodeRecorder, stamp_ns
-from cdp_data.topics import CONTRACT, ROBOT_STREAMS, VIEWER_STREAMS, load_topic_map
+from cdp_data.topics import CONTRACT, ROBOT_STREAMS, STREAMS, VIEWER_STREAMS, load_topic_map
 from cdp_sim.config import load_sim_config
 from cdp_sim.demonstrator import ScriptedDemonstrator, make_scripted_driver
 from cdp_sim.env import InsertionEnv
@@ -171,6 +171,14 @@ def test_same_seed_writes_the_same_v2_file(tmp_path):
     second, _, _ = _record_v2(tmp_path / "b.mcap", 500_001, t_max_s=0.5)
     assert read_episode(first).has("latch")
     assert first.read_bytes() == second.read_bytes()
+
+
+def test_every_stream_has_its_row_in_the_topic_contract():
+    contract = (Path(__file__).parents[2] / "docs" / "topics.md").read_text()
+    for spec in STREAMS.values():
+        types = " or ".join(f"`{t}`" for t in spec.types)
+        assert (f"| `{spec.key}` | `{spec.topic}` | {types} | {spec.rate} | {'yes' if spec.required else 'no'} |"
+                in contract), spec.key
 
 
 def _write_foreign_bag(directory: Path) -> Path:
