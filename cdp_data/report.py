@@ -238,17 +238,17 @@ def format_stat(stat: Stat, digits: int) -> str:
     return f"{stat.mean:.{digits}f} ± {stat.std:.{digits}f}"
 
 
-def format_rate(g: GroupMetrics) -> str:
-    """The success rate, its count and its 95 % Wilson interval over the episodes."""
+def format_rate(g: GroupMetrics, interval: tuple[float, float] | None = None) -> str:
+    """The success rate, its count and its 95 % interval: ``interval``, or the Wilson interval over the episodes."""
     if not g.judged:
         return f"– (0/0, {g.unknown} unknown)"
     unknown = f", {g.unknown} unknown" if g.unknown else ""
-    low, high = wilson_interval(g.successes, g.judged)
+    low, high = interval or wilson_interval(g.successes, g.judged)
     return f"{g.success_rate:.3f} ({g.successes}/{g.judged}{unknown}) [{low:.2f}, {high:.2f}]"
 
 
-def metric_cells(g: GroupMetrics) -> list[str]:
-    return [format_rate(g), format_stat(g.completion_time_s, 2), format_stat(g.mean_fz_all_n, 3),
+def metric_cells(g: GroupMetrics, interval: tuple[float, float] | None = None) -> list[str]:
+    return [format_rate(g, interval), format_stat(g.completion_time_s, 2), format_stat(g.mean_fz_all_n, 3),
             format_stat(g.mean_fz_success_n, 3), format_stat(g.peak_fz_all_n, 3), format_stat(g.peak_fz_success_n, 3)]
 
 
