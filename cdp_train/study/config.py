@@ -7,7 +7,7 @@ import copy
 import json
 import tomllib
 from collections.abc import Sequence
-from dataclasses import dataclass, field, fields
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
@@ -21,6 +21,9 @@ from cdp_train.configuration import PRESETS, PolicyConfig
 from cdp_train.study.protocol import IN_DOMAIN, OUT_OF_DOMAIN, PAPER_ACTION_STEPS, POLICIES, STAGES
 
 STUDIES_DIR = Path(__file__).parent / "studies"
+# Where the study's files go, where and how many episodes run at once, which stages and training seeds an
+# invocation runs: a resume may change them, and the study's results do not depend on them.
+RUN_SETTINGS = ("out", "results", "workers", "backend", "ray_address", "stages", "training_seeds")
 # Fields a study file writes as a table of PolicyConfig fields; StudyConfig holds them as (field, value) pairs.
 POLICY_TABLES = ("policy_overrides", "tactile_policy_overrides")
 # The lowest value of each count; None, where a field allows it, means "see the field".
@@ -46,6 +49,11 @@ class StudyConfig:
     max_batches_per_epoch: int | None = None
     policy_preset: str = "cpu"  # the PolicyConfig preset the policy_overrides apply to
     seed: int = 0  # the first demo's seed on each connector
+    # The seeds each policy (and the fine-tune, and each DAgger round) is trained with, one training per seed: the
+    # initialisation, batch order, crops, diffusion noise and validation split (cdp-train --seed). Every seed's
+    # policies are evaluated on the same episodes, and the results pool them. An invocation runs the seeds listed;
+    # the results pool every seed the study's directory has finished.
+    training_seeds: tuple[int, ...] = (0,)
     # The first evaluation episode's seed on each connector (the probes' too). Studies from v6 to v10 used 100 000,
     # inside today's training range (cdp_sim/seeds.py); a new study evaluates on development or test seeds.
     eval_seed: int = 100_000
@@ -112,6 +120,9 @@ class StudyConfig:
             value = getattr(self, name)
             if value is not None and not value >= minimum:
                 raise ValueError(f"{name} must be at least {minimum}, not {value}")
+        if not self.training_seeds or min(self.training_seeds) < 0 or len(set(self.training_seeds)) < len(
+                self.training_seeds):
+            raise ValueError(f"training_seeds must be distinct seeds of at least 0, not {list(self.training_seeds)}")
         for name in ("finetune_lr", "dagger_lr"):
             value = getattr(self, name)
             if value is not None and not value > 0:
@@ -213,6 +224,11 @@ class StudyConfig:
             profile = options[:1] if self.sim_profile is not None else []  # a profile comes first
             options = [*profile, f"perturbation_std_m={self.demo_perturbation_std_m}", *options[len(profile):]]
         return str(DriverSpec("scripted", ",".join(options)))
+
+
+def settings_record(cfg: StudyConfig) -> dict[str, Any]:
+    """The study's settings as JSON values, as stages.json records them."""
+    return json.loads(json.dumps(asdict(cfg)))
 
 
 def _merged(base: dict, over: dict) -> dict:

@@ -20,9 +20,26 @@ DAGGER_ROUND_SEEDS = 10_000  # round r rolls out from DAGGER_SEED + (r - 1) * DA
 DAGGER_POLICIES = (VISION_FORCE, CONTACTDP)
 STAGES = ("demos", "dataset", "train", "eval", "zero_shot", "finetune", "force_ablation", "tactile_ablation",
           "replanning", "dagger", "results")
+# The stages run once per training seed: those that train a policy or evaluate one. The demos, their dataset and
+# the results are the study's.
+SEEDED_STAGES = ("train", "eval", "zero_shot", "finetune", "force_ablation", "tactile_ablation", "replanning",
+                 "dagger")
 # Input ablations: stage -> (policy, the input zeroed at test time).
 ABLATIONS = {"force_ablation": (VISION_FORCE, "force"), "tactile_ablation": (CONTACTDP, "tactile")}
 PAPER_ACTION_STEPS = 8
+
+
+def training_seed_root(root: Path, training_seed: int) -> Path:
+    """Where a training seed's policies and their evaluations live: seed 0's in the study's directory itself (the
+    layout of a study before it had training seeds), seed k's in training_seed<k>/ inside it."""
+    return root if training_seed == 0 else root / f"training_seed{training_seed}"
+
+
+def for_training_seed(name: str, training_seed: int) -> str:
+    """A stage's or an evaluation's name for one training seed: seed 0's is the name itself, seed k's has the
+    training_seed<k>/ of its directory before it ("eval/vision", "training_seed1/eval/vision"). stages.json records
+    a stage's run for a seed by it."""
+    return training_seed_root(Path(), training_seed).joinpath(name).as_posix()
 
 
 def dagger_work(root: Path, name: str, round_: int) -> Path:

@@ -1,5 +1,5 @@
 """The study's evaluation runs read back: each episode's metrics and Fz trace and, for a failed one, where
-and how far into the socket its plug stopped."""
+and how far into the socket its plug stopped; each evaluation's success pooled over its training seeds."""
 
 from __future__ import annotations
 
@@ -8,25 +8,40 @@ import math
 from collections import defaultdict
 from collections.abc import Sequence
 from concurrent.futures import Executor
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from cdp_data.metrics import GroupMetrics, Sidecar, summarize
-from cdp_data.report import EpisodeRecord, format_rate, load_episode
+from cdp_data.report import EpisodeRecord, format_rate, load_episode, metric_cells
 from cdp_data.segment import UnsegmentableEpisode, segment_episode
 from cdp_sim.config import POLICY_RATE_HZ
 from cdp_sim.connectors import load_connector
 from cdp_sim.errors import ConfigError
+from cdp_train.study.intervals import success_interval
+from cdp_train.study.protocol import for_training_seed
+
+
+@dataclass(frozen=True)
+class PooledRate:
+    """A success rate pooled over the training seeds an evaluation was made for, its 95 % interval (None: no
+    episode) and each seed's rate."""
+
+    rate: float | None
+    interval: tuple[float, float] | None
+    per_seed: dict[int, float | None]
 
 
 class EvaluationRuns:
     """Episode records (metrics, Fz trace) of every evaluation run of the study, read once, in parallel by
-    ``pool`` (a study has thousands of episodes to decode)."""
+    ``pool`` (a study has thousands of episodes to decode). An evaluation (e.g. "eval/vision") has a run per
+    training seed; its rates pool them."""
 
     def __init__(self, root: Path, pool: Executor):
         self.root = root
         self.pool = pool
+        # Keyed by run: an evaluation's name for one training seed.
         self.records: dict[str, list[EpisodeRecord]] = {}
         # Failed episodes by (connector, termination, last phase): how deep each one's plug ended (None: unknown).
         self.failures: dict[str, dict[tuple[str, str, str], list[float | None]]] = {}
@@ -36,11 +51,13 @@ class EvaluationRuns:
         # Per connector, each episode's deepest plug-socket contact overall and into the side walls, in m (the
         # simulator records them in every episode's metadata; a robot's episodes have neither).
         self.penetrations: dict[str, dict[str, list[tuple[float, float]]]] = {}
+        self.runs: dict[str, dict[int, str]] = {}  # evaluation -> training seed -> run (protocol.for_training_seed)
 
-    def load(self, label: str, run_dir: Path) -> None:
+    def load(self, evaluation: str, training_seed: int, run_dir: Path) -> None:
+        run = for_training_seed(evaluation, training_seed)
         records, failures, shifts, penetrations = [], defaultdict(list), {True: [], False: []}, defaultdict(list)
         for record, failure, depth, shift, penetration in self.pool.map(
-                functools.partial(_read_run_episode, label=label), sorted(run_dir.glob("*.mcap")), chunksize=8):
+                functools.partial(_read_run_episode, label=run), sorted(run_dir.glob("*.mcap")), chunksize=8):
             records.append(record)
             if penetration is not None:
                 penetrations[record.metrics.connector].append(penetration)
@@ -48,24 +65,60 @@ class EvaluationRuns:
                 failures[failure].append(depth)
             if shift is not None:
                 shifts[bool(record.metrics.success)].append(shift)
-        self.records[label] = records
-        self.failures[label] = dict(failures)
-        self.in_hand_shifts[label] = shifts
-        self.penetrations[label] = dict(penetrations)
+        self.records[run] = records
+        self.failures[run] = dict(failures)
+        self.in_hand_shifts[run] = shifts
+        self.penetrations[run] = dict(penetrations)
+        self.runs.setdefault(evaluation, {})[training_seed] = run
 
-    def group(self, label: str, connectors: Sequence[str] | None = None) -> GroupMetrics:
-        chosen = [r.metrics for r in self.records[label] if connectors is None or r.metrics.connector in connectors]
-        return summarize((label,), chosen)
+    def __contains__(self, evaluation: str) -> bool:
+        return evaluation in self.runs
 
-    def rates(self, label: str, connectors: Sequence[str]) -> dict[str, float | None]:
-        """Success rate of a run per connector and over all of them, for summary.json."""
-        return ({c: success_rate(self.group(label, [c])) for c in connectors}
-                | {"overall": success_rate(self.group(label, connectors))})
+    def training_seeds(self, evaluation: str) -> list[int]:
+        return sorted(self.runs[evaluation])
 
-    def rate_rows(self, labels: Sequence[str], connectors: Sequence[str]) -> list[list[str]]:
-        """Success of each run per connector, then over all of them."""
-        return [[one or "all in-domain", *[format_rate(self.group(label, [one] if one else connectors))
-                                           for label in labels]] for one in [*connectors, None]]
+    def seed_records(self, evaluation: str) -> dict[int, list[EpisodeRecord]]:
+        return {seed: self.records[run] for seed, run in sorted(self.runs[evaluation].items())}
+
+    def seed_groups(self, evaluation: str, connectors: Sequence[str] | None = None) -> dict[int, GroupMetrics]:
+        return {seed: _group(evaluation, records, connectors)
+                for seed, records in self.seed_records(evaluation).items()}
+
+    def group(self, evaluation: str, connectors: Sequence[str] | None = None) -> GroupMetrics:
+        """An evaluation's episodes on these connectors (None: all), every training seed's together."""
+        return _group(evaluation, [r for records in self.seed_records(evaluation).values() for r in records],
+                      connectors)
+
+    def interval(self, evaluation: str, connectors: Sequence[str] | None = None) -> tuple[float, float] | None:
+        counts = [(g.successes, g.judged) for g in self.seed_groups(evaluation, connectors).values()]
+        return success_interval(counts) if any(n for _, n in counts) else None
+
+    def rate(self, evaluation: str, connectors: Sequence[str]) -> PooledRate:
+        interval = self.interval(evaluation, connectors)
+        return PooledRate(success_rate(self.group(evaluation, connectors)),
+                          None if interval is None else (round(interval[0], 4), round(interval[1], 4)),
+                          {seed: success_rate(g) for seed, g in self.seed_groups(evaluation, connectors).items()})
+
+    def rates(self, evaluation: str, connectors: Sequence[str]) -> dict[str, PooledRate]:
+        """Success rate of an evaluation per connector and over all of them, for summary.json."""
+        return {c: self.rate(evaluation, [c]) for c in connectors} | {"overall": self.rate(evaluation, connectors)}
+
+    def rate_cell(self, evaluation: str, connectors: Sequence[str]) -> str:
+        return format_rate(self.group(evaluation, connectors), self.interval(evaluation, connectors))
+
+    def cells(self, evaluation: str, connectors: Sequence[str]) -> list[str]:
+        """The cells of the paper's metric columns (report.METRIC_COLUMNS)."""
+        return metric_cells(self.group(evaluation, connectors), self.interval(evaluation, connectors))
+
+    def rate_rows(self, evaluations: Sequence[str], connectors: Sequence[str]) -> list[list[str]]:
+        """Success of each evaluation per connector, then over all of them."""
+        return [[one or "all in-domain", *[self.rate_cell(e, [one] if one else connectors) for e in evaluations]]
+                for one in [*connectors, None]]
+
+
+def _group(evaluation: str, records: Sequence[EpisodeRecord], connectors: Sequence[str] | None) -> GroupMetrics:
+    return summarize((evaluation,), [r.metrics for r in records if connectors is None or r.metrics.connector in
+                                     connectors])
 
 
 def success_rate(g: GroupMetrics) -> float | None:

@@ -16,7 +16,6 @@
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import os
 import platform
@@ -29,17 +28,20 @@ from pathlib import Path
 from cdp_data.drivers import DriverSpec
 from cdp_sim.config import POLICY_RATE_HZ
 from cdp_train.study.action_change import action_change_when_zeroed
-from cdp_train.study.config import StudyConfig
+from cdp_train.study.config import RUN_SETTINGS, StudyConfig, settings_record
 from cdp_train.study.protocol import (
     ABLATIONS,
     CONTACTDP,
     DAGGER_POLICIES,
     FINETUNE_SEED,
     POLICIES,
+    SEEDED_STAGES,
     STAGES,
     VISION_DP,
     dagger_seed,
     dagger_work,
+    for_training_seed,
+    training_seed_root,
 )
 from cdp_train.study.tables import write_results
 
@@ -54,8 +56,6 @@ STAGE_SETTINGS = {"finetune": ("finetune_demos", "finetune_epochs", "finetune_co
 # one reruns the stage, keeping its finished rounds and episodes.
 STAGE_EXTENDABLE = {"dagger": ("dagger_rounds", "dagger_interim_eval_episodes")}
 RESULTS_NEED = ("eval",)  # the tables of the other stages are written where those stages are done
-# Where the study's files go, where and how many episodes run at once, which stages it has: a resume may change them.
-RUN_SETTINGS = ("out", "results", "workers", "backend", "ray_address", "stages")
 
 
 class Study:
@@ -76,9 +76,13 @@ class Study:
     def _take_up_settings(self) -> None:
         """Resume under this config: refuse a changed setting that every stage reads; rerun the stages that
         read only changed settings (from scratch, or keeping their finished work where they can)."""
-        settings = _jsonable(self.cfg)
+        settings = settings_record(self.cfg)
         # A setting added since the study was started takes its default.
-        saved = {**_jsonable(StudyConfig()), **self.state["config"]} if "config" in self.state else settings
+        saved = {**settings_record(StudyConfig()), **self.state["config"]} if "config" in self.state else settings
+        if "config" in self.state and "training_seeds" not in self.state["config"] and saved["seed"] != 0:
+            raise ValueError(f"{self._state_path}: this study was started before training seeds, when its policies "
+                             f"trained with the demo seed ({saved['seed']}) where they now train with training seed 0; "
+                             "use another --out")
         changed = {field for field, value in settings.items() if saved[field] != value} - set(RUN_SETTINGS)
         stale = [stage for stage, fields in STAGE_SETTINGS.items() if changed & set(fields)]
         regrown = [stage for stage, fields in STAGE_EXTENDABLE.items() if changed & set(fields) and stage not in stale]
@@ -86,15 +90,21 @@ class Study:
                 field for fields in STAGE_EXTENDABLE.values() for field in fields}:
             raise ValueError(f"{self._state_path}: this study was started with other settings "
                              f"({', '.join(sorted(changed))}); use another --out")
+        # Every training seed an invocation has run in this directory (before training seeds: seed 0).
+        started = self.state.get("training_seeds", [0] if "config" in self.state else [])
         self.state["config"] = settings
+        self.state["training_seeds"] = sorted({*started, *self.cfg.training_seeds})
         for stage in stale:
             self.log(f"[{stage}] its settings changed, so it runs again")
-            shutil.rmtree(self.root / stage, ignore_errors=True)
-            self.state.get("stages", {}).pop(stage, None)
+            for path in {self.root / stage, *(training_seed_root(self.root, seed) / stage for seed in started)}:
+                shutil.rmtree(path, ignore_errors=True)  # the study's own fine-tune demos too
+            for seed in started:
+                self.state.get("stages", {}).pop(for_training_seed(stage, seed), None)
         for stage in regrown:
             self.log(f"[{stage}] its rounds changed, so it runs again; finished rounds and episodes are kept")
-            self.state.get("stages", {}).pop(stage, None)
-        if stale or regrown:
+            for seed in started:
+                self.state.get("stages", {}).pop(for_training_seed(stage, seed), None)
+        if stale or regrown or started != self.state["training_seeds"]:
             self._save()
 
     # ---------------------------------------------------------------- bookkeeping
@@ -111,15 +121,18 @@ class Study:
         os.replace(tmp, self._state_path)
 
     def run(self, stages: tuple[str, ...] = STAGES) -> dict:
+        """Run these stages, each seeded one once per training seed."""
         for stage in stages:
-            if self._done(stage) and stage != "results":  # results are cheap and always rewritten
-                self.log(f"[{stage}] done already ({self.state['stages'][stage]['wall_s']} s), skipped")
-                continue
-            self.log(f"[{stage}] running")
-            start = time.perf_counter()
-            facts = getattr(self, f"stage_{stage}")() or {}
-            self._mark(stage, time.perf_counter() - start, **facts)
-            self.log(f"[{stage}] finished in {time.perf_counter() - start:.0f} s")
+            for seed in self.cfg.training_seeds if stage in SEEDED_STAGES else (None,):
+                name = stage if seed is None else for_training_seed(stage, seed)
+                if self._done(name) and stage != "results":  # results are cheap and always rewritten
+                    self.log(f"[{name}] done already ({self.state['stages'][name]['wall_s']} s), skipped")
+                    continue
+                self.log(f"[{name}] running")
+                start = time.perf_counter()
+                facts = getattr(self, f"stage_{stage}")(*(() if seed is None else (seed,))) or {}
+                self._mark(name, time.perf_counter() - start, **facts)
+                self.log(f"[{name}] finished in {time.perf_counter() - start:.0f} s")
         return self.state
 
     # ---------------------------------------------------------------- stages
@@ -168,8 +181,9 @@ class Study:
             staging.rename(dataset)
         return self._segment(files, dataset)
 
-    def _train(self, name: str, modalities, dataset: Path, out: Path, epochs: int, init: str | None = None,
-               lr: float | None = None, frozen: tuple[str, ...] = (), train_on_failures: bool = False) -> dict:
+    def _train(self, name: str, modalities, dataset: Path, out: Path, epochs: int, training_seed: int,
+               init: str | None = None, lr: float | None = None, frozen: tuple[str, ...] = (),
+               train_on_failures: bool = False) -> dict:
         from cdp_train.train import BatchEta, TrainConfig, train
 
         start, eta = time.perf_counter(), BatchEta()
@@ -181,16 +195,22 @@ class Study:
 
         cfg = TrainConfig(dataset=str(dataset), out=str(out), modalities=tuple(modalities),
                           preset=self.cfg.policy_preset, epochs=epochs, batch_size=self.cfg.batch_size,
-                          seed=self.cfg.seed, init=init, max_batches_per_epoch=self.cfg.max_batches_per_epoch,
+                          seed=training_seed, init=init, max_batches_per_epoch=self.cfg.max_batches_per_epoch,
                           policy_overrides=() if init else self.cfg.policy_overrides_for(modalities), lr=lr,
                           frozen=frozen, train_on_failures=train_on_failures)
         summary = train(cfg, progress)
         return {"final_train_loss": summary["final_train_loss"], "final_val_loss": summary["final_val_loss"],
                 "steps": summary["steps"], "wall_s": round(time.perf_counter() - start, 1)}
 
-    def stage_train(self) -> dict:
-        return {name: self._train(name, modalities, self.root / "dataset", self.root / "policies" / name,
-                                  self.cfg.epochs) for name, modalities in POLICIES.items()}
+    @staticmethod
+    def _named(name: str, training_seed: int) -> str:
+        """A training's name in the log: with its training seed, but for seed 0."""
+        return name if training_seed == 0 else f"{name}, training seed {training_seed}"
+
+    def stage_train(self, seed: int) -> dict:
+        policies = training_seed_root(self.root, seed) / "policies"
+        return {name: self._train(self._named(name, seed), modalities, self.root / "dataset", policies / name,
+                                  self.cfg.epochs, seed) for name, modalities in POLICIES.items()}
 
     def _weights(self, run: Path) -> Path:
         """The checkpoint of a training run that the study evaluates and fine-tunes from."""
@@ -209,64 +229,69 @@ class Study:
         return self._collect(out, connectors, episodes or self.cfg.eval_episodes, self.cfg.eval_seed,
                              DriverSpec("policy", str(self._weights(run)), options))
 
-    def stage_eval(self) -> dict:
-        return {name: self._evaluate(self.root / "policies" / name, self.root / "eval" / name, self.in_domain)
-                for name in POLICIES}
+    def stage_eval(self, seed: int) -> dict:
+        at = training_seed_root(self.root, seed)
+        return {name: self._evaluate(at / "policies" / name, at / "eval" / name, self.in_domain) for name in POLICIES}
 
-    def stage_zero_shot(self) -> dict:
-        return {name: self._evaluate(self.root / "policies" / name, self.root / "zero_shot" / name, self.out_of_domain)
+    def stage_zero_shot(self, seed: int) -> dict:
+        at = training_seed_root(self.root, seed)
+        return {name: self._evaluate(at / "policies" / name, at / "zero_shot" / name, self.out_of_domain)
                 for name in (VISION_DP, CONTACTDP)}
 
-    def stage_finetune(self) -> dict:
-        connector = self.cfg.finetune_connector
+    def stage_finetune(self, seed: int) -> dict:
+        """Each training seed's ContactDP fine-tuned with that seed on the study's fine-tune demos (collected and
+        segmented once, in finetune/)."""
+        connector, at = self.cfg.finetune_connector, training_seed_root(self.root, seed)
         demos = self.root / "finetune" / "demos"
         self._collect(demos, (connector,), self.cfg.finetune_demos, FINETUNE_SEED, self.cfg.demonstrator)
         replayed = [path for c in self.in_domain
                     for path in sorted((self.root / "demos").glob(f"{c}_s*.mcap"))[:self.cfg.finetune_replay_demos]]
         self._segment(sorted(demos.glob("*.mcap")) + replayed, self.root / "finetune" / "dataset")
-        trained = self._train("finetune", POLICIES[CONTACTDP], self.root / "finetune" / "dataset",
-                              self.root / "finetune" / "policy", self.cfg.finetune_epochs,
-                              init=str(self._weights(self.root / "policies" / CONTACTDP)),
+        trained = self._train(self._named("finetune", seed), POLICIES[CONTACTDP], self.root / "finetune" / "dataset",
+                              at / "finetune" / "policy", self.cfg.finetune_epochs, seed,
+                              init=str(self._weights(at / "policies" / CONTACTDP)),
                               lr=self.cfg.finetune_lr, frozen=self.cfg.finetune_frozen)
-        evaluated = self._evaluate(self.root / "finetune" / "policy", self.root / "finetune" / "eval", (connector,))
+        evaluated = self._evaluate(at / "finetune" / "policy", at / "finetune" / "eval", (connector,))
         return {"train": trained, "eval": evaluated}
 
-    def _input_ablation(self, stage: str) -> dict:
+    def _input_ablation(self, stage: str, seed: int) -> dict:
         name, zeroed = ABLATIONS[stage]
-        run = self.root / "policies" / name
-        evaluated = self._evaluate(run, self.root / "ablation" / f"{name}_zero_{zeroed}", self.in_domain,
+        at = training_seed_root(self.root, seed)
+        run = at / "policies" / name
+        evaluated = self._evaluate(run, at / "ablation" / f"{name}_zero_{zeroed}", self.in_domain,
                                    self.cfg.episodes_per_probe, (("zero", zeroed),))
         return {"eval": evaluated,
                 "action_change": action_change_when_zeroed(self._weights(run), self.root / "dataset", zeroed)}
 
-    def stage_force_ablation(self) -> dict:
-        return self._input_ablation("force_ablation")
+    def stage_force_ablation(self, seed: int) -> dict:
+        return self._input_ablation("force_ablation", seed)
 
-    def stage_tactile_ablation(self) -> dict:
-        return self._input_ablation("tactile_ablation")
+    def stage_tactile_ablation(self, seed: int) -> dict:
+        return self._input_ablation("tactile_ablation", seed)
 
-    def stage_replanning(self) -> dict:
+    def stage_replanning(self, seed: int) -> dict:
+        at = training_seed_root(self.root, seed)
         steps = (("action_steps", str(self.cfg.compared_action_steps)),)
-        return {name: self._evaluate(self.root / "policies" / name, self.root / "replanning" / name,
+        return {name: self._evaluate(at / "policies" / name, at / "replanning" / name,
                                      self.in_domain, self.cfg.episodes_per_probe, steps)
                 for name in POLICIES}
 
-    def stage_dagger(self) -> dict:
+    def stage_dagger(self, seed: int) -> dict:
         if not self.cfg.dagger_rollouts:
             self.log("  dagger_rollouts is 0: no DAgger round")
             return {}
         expert = tuple(("expert", option) for option in [*self.cfg.expert_options, *self.cfg.dagger_expert_overrides])
-        facts = {}
+        at, facts = training_seed_root(self.root, seed), {}
         for name in DAGGER_POLICIES:
-            weights, dataset, rounds = self._weights(self.root / "policies" / name), self.root / "dataset", []
+            weights, dataset, rounds = self._weights(at / "policies" / name), self.root / "dataset", []
             for round_ in range(1, self.cfg.dagger_rounds + 1):
-                work = dagger_work(self.root, name, round_)
+                work = dagger_work(at, name, round_)
                 rollouts = self._collect(work / "rollouts", self.in_domain, self.cfg.dagger_rollouts,
                                          dagger_seed(round_), DriverSpec("dagger", str(weights), expert))
                 self._extend_dataset(dataset, sorted((work / "rollouts").glob("*.mcap")), work / "dataset")
-                trained = self._train(f"dagger {name} round {round_}", POLICIES[name], work / "dataset",
-                                      work / "policy", self.cfg.dagger_epochs, init=str(weights),
-                                      lr=self.cfg.dagger_lr, train_on_failures=True)
+                trained = self._train(self._named(f"dagger {name} round {round_}", seed), POLICIES[name],
+                                      work / "dataset", work / "policy", self.cfg.dagger_epochs, seed,
+                                      init=str(weights), lr=self.cfg.dagger_lr, train_on_failures=True)
                 evaluated = self._evaluate(work / "policy", work / "eval", self.in_domain,
                                            self.cfg.dagger_eval_episodes(round_))
                 rounds.append({"rollouts": rollouts, "train": trained, "eval": evaluated})
@@ -275,18 +300,19 @@ class Study:
         return facts
 
     def stage_results(self) -> dict:
+        """The tables of every stage done, each pooling the training seeds that have finished it (this
+        invocation's and earlier ones')."""
         done = self.state.get("stages", {})
-        missing = [stage for stage in RESULTS_NEED if not self._done(stage)]
+        missing = [for_training_seed(stage, seed) for stage in RESULTS_NEED for seed in self.cfg.training_seeds
+                   if not self._done(for_training_seed(stage, seed))]
         if missing:
             raise ValueError(f"{self.root}: the results need the {', '.join(missing)} stage(s) done first")
-        wall = {stage: done[stage]["wall_s"] for stage in STAGES if stage in done and stage != "results"}
-        write_results(self.root, Path(self.cfg.results), self.cfg, wall, _environment(), self.log,
-                      state_facts=done)
+        finished = {stage: [seed for seed in self.state["training_seeds"] if self._done(for_training_seed(stage, seed))]
+                    for stage in SEEDED_STAGES}
+        wall = {name: facts["wall_s"] for name, facts in done.items() if name != "results"}  # in the order run
+        write_results(self.root, Path(self.cfg.results), self.cfg, wall, _environment(), self.log, state_facts=done,
+                      finished=finished)
         return {}
-
-
-def _jsonable(cfg: StudyConfig) -> dict:
-    return json.loads(json.dumps(dataclasses.asdict(cfg)))
 
 
 def _environment() -> dict:

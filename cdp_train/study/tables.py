@@ -24,23 +24,26 @@ from cdp_data.report import (
     build_content,
     find_episodes,
     format_rate,
-    metric_cells,
     paper_cells,
     write_report,
 )
 from cdp_sim.connectors import load_connector
 from cdp_train.study.config import StudyConfig
+from cdp_train.study.intervals import METHOD as INTERVAL_METHOD
 from cdp_train.study.protocol import (
     ABLATIONS,
     CONTACTDP,
     DAGGER_POLICIES,
     FINETUNE_SEED,
     POLICIES,
+    SEEDED_STAGES,
     VISION_DP,
     dagger_seed,
     dagger_work,
+    for_training_seed,
+    training_seed_root,
 )
-from cdp_train.study.runs import EvaluationRuns, success_rate
+from cdp_train.study.runs import EvaluationRuns, PooledRate
 
 ZEROED = {"force": "wrench", "tactile": "tactile change"}
 IN_SOCKET_MM = 1.0  # a failed plug deeper than this jammed in the socket; shallower, it stalled on the face
@@ -55,34 +58,34 @@ def _paper_rows(connector: str | None, table: str) -> list[paper_reference.Paper
     return [r for r in paper_reference.rows_for(connector) if r.table == table]
 
 
-def _load_runs(root: Path, cfg: StudyConfig, runs: EvaluationRuns) -> tuple[dict, list[str], dict]:
-    """Every evaluation run the study made; returns the input ablations run (stage -> (policy, input zeroed,
-    run label)), the policies re-planned, and each DAgger policy's evaluated rounds' run labels in order."""
+def _load_runs(root: Path, cfg: StudyConfig, runs: EvaluationRuns, finished: dict[str, list[int]]
+               ) -> tuple[dict, list[str], dict]:
+    """Every evaluation run of each stage by the training seeds that finished it; returns the input ablations run
+    (stage -> (policy, input zeroed, evaluation)), the policies re-planned, and each DAgger policy's evaluated
+    rounds in order."""
+    def load(stage: str, evaluation: str, inside: str = "") -> None:
+        for seed in finished[stage]:
+            runs.load(evaluation, seed, training_seed_root(root, seed) / evaluation / inside)
+
     for name in POLICIES:
-        runs.load(f"eval/{name}", root / "eval" / name)
+        load("eval", f"eval/{name}")
     for name in (VISION_DP, CONTACTDP):
-        if (root / "zero_shot" / name).is_dir():
-            runs.load(f"zero_shot/{name}", root / "zero_shot" / name)
-    if (root / "finetune" / "eval").is_dir():
-        runs.load("finetune", root / "finetune" / "eval")
+        load("zero_shot", f"zero_shot/{name}")
+    load("finetune", "finetune", "eval")
     ablations = {}
     for stage, (name, zeroed) in ABLATIONS.items():
-        label = f"ablation/{name}_zero_{zeroed}"
-        if (root / label).is_dir():
-            ablations[stage] = (name, zeroed, label)
-            runs.load(label, root / label)
-    replanned = [name for name in POLICIES if (root / "replanning" / name).is_dir()]
+        if finished[stage]:
+            ablations[stage] = (name, zeroed, f"ablation/{name}_zero_{zeroed}")
+            load(stage, ablations[stage][2])
+    replanned = list(POLICIES) if finished["replanning"] else []
     for name in replanned:
-        runs.load(f"replanning/{name}", root / "replanning" / name)
+        load("replanning", f"replanning/{name}")
     dagger_rounds = {}
-    for name in DAGGER_POLICIES:
-        for round_ in range(1, cfg.dagger_rounds + 1):
-            work = dagger_work(root, name, round_)
-            if not (work / "eval").is_dir():
-                break
-            label = str(work.relative_to(root))
-            runs.load(label, work / "eval")
-            dagger_rounds.setdefault(name, []).append(label)
+    if finished["dagger"] and cfg.dagger_rollouts:  # a finished DAgger stage has every round
+        for name in DAGGER_POLICIES:
+            dagger_rounds[name] = [dagger_work(Path(), name, r).as_posix() for r in range(1, cfg.dagger_rounds + 1)]
+            for evaluation in dagger_rounds[name]:
+                load("dagger", evaluation, "eval")
     return ablations, replanned, dagger_rounds
 
 
@@ -94,48 +97,68 @@ def _paper_tables(runs: EvaluationRuns, cfg: StudyConfig) -> list[tuple[str, Tab
         for connector in in_domain:
             paper = [r for r in _paper_rows(connector, "I") if r.method == _label(name)]
             marks = ["✓" if m in modalities else "✗" for m in POLICIES[CONTACTDP]]
-            rows.append([connector, *marks, *metric_cells(runs.group(f"eval/{name}", [connector])),
+            rows.append([connector, *marks, *runs.cells(f"eval/{name}", [connector]),
                          f"{paper[0].success_rate:.3f}" if paper else ""])
     ablation = Table("Table I — the modality ablation per connector",
                      ["connector", *POLICIES[CONTACTDP], *METRIC_COLUMNS, "paper S"], rows)
     # Table II (tab:comparison): overall in-domain.
-    rows = [[f"ours: {MODALITY_SETS[name].method}", *metric_cells(runs.group(f"eval/{name}", in_domain))]
+    rows = [[f"ours: {MODALITY_SETS[name].method}", *runs.cells(f"eval/{name}", in_domain)]
             for name in POLICIES]
     rows += [[f"paper: {row.method}", *paper_cells(row)] for row in _paper_rows(None, "II")]
     overall = Table(f"Table II — overall in-domain performance ({cfg.eval_episodes} episodes per connector)",
                     ["method", *METRIC_COLUMNS], rows)
     tables = [("table1_ablation", ablation), ("table2_overall", overall)]
-    if f"zero_shot/{CONTACTDP}" not in runs.records:
+    if f"zero_shot/{CONTACTDP}" not in runs:
         return tables
     # Table III (tab:unseen_white): fine-tuning on the unseen connector.
     connector = cfg.finetune_connector
-    rows = [["ours: 0 demos", *metric_cells(runs.group(f"zero_shot/{CONTACTDP}", [connector]))],
-            [f"ours: {cfg.finetune_demos} demos", *metric_cells(runs.group("finetune", [connector]))]]
+    rows = [["ours: 0 demos", *runs.cells(f"zero_shot/{CONTACTDP}", [connector])],
+            [f"ours: {cfg.finetune_demos} demos", *runs.cells("finetune", [connector])]]
     rows += [[f"paper: {r.method.split(', ')[1]}", *paper_cells(r)] for r in _paper_rows(connector, "III")]
     finetune = Table(f"Table III — {connector}: zero-shot and after fine-tuning {MODALITY_SETS[CONTACTDP].method}",
                      ["demos", *METRIC_COLUMNS], rows)
     # Table IV (tab:success_rates): zero-shot success.
     rows = []
     for connector in cfg.out_of_domain_connectors:
-        cells = [connector, *(format_rate(runs.group(f"zero_shot/{name}", [connector]))
-                              for name in (VISION_DP, CONTACTDP))]
+        cells = [connector, *(runs.rate_cell(f"zero_shot/{name}", [connector]) for name in (VISION_DP, CONTACTDP))]
         for name in (VISION_DP, CONTACTDP):
             paper = [r for r in _paper_rows(connector, "IV") if r.method == MODALITY_SETS[name].method]
             cells.append(f"{paper[0].success_rate:.3f}" if paper else "")
         rows.append(cells)
     zero_shot = Table("Table IV — zero-shot success on unseen connectors",
                       ["connector", "ours: vision DP", "ours: ContactDP", "paper: vision DP", "paper: ContactDP"], rows)
-    return [*tables, *([("table3_finetune", finetune)] if "finetune" in runs.records else []),
+    return [*tables, *([("table3_finetune", finetune)] if "finetune" in runs else []),
             ("table4_zero_shot", zero_shot)]
 
 
+def _action_change(state_facts: dict, stage: str, seeds: list[int]) -> dict:
+    """How much an input ablation's zeroing changes the policy's actions, averaged over its training seeds."""
+    changes = [state_facts[for_training_seed(stage, seed)]["action_change"] for seed in seeds]
+    if not changes:
+        return {}
+
+    def mean(key: str) -> float | None:
+        values = [change[key] for change in changes if change[key] is not None]
+        return float(np.mean(values)) if values else None
+
+    return {"relative_change": mean("relative_change"), "relative_change_in_contact":
+            mean("relative_change_in_contact"), "windows": changes[0]["windows"]}
+
+
+def _dagger_rollouts(state_facts: dict, name: str, seeds: list[int]) -> str:
+    """A DAgger policy's successful rollouts by round, every training seed's together."""
+    rounds = zip(*(state_facts[for_training_seed("dagger", seed)][name]["rounds"] for seed in seeds), strict=True)
+    return ", ".join(f"{sum(r['rollouts']['successes'] for r in by_seed)}/"
+                     f"{sum(r['rollouts']['episodes'] for r in by_seed)}" for by_seed in rounds)
+
+
 def _probe_tables(runs: EvaluationRuns, cfg: StudyConfig, ablations: dict, replanned: list[str],
-                  dagger_rounds: dict, state_facts: dict) -> list[tuple[str, Table]]:
+                  dagger_rounds: dict, state_facts: dict, finished: dict[str, list[int]]) -> list[tuple[str, Table]]:
     in_domain = cfg.in_domain_connectors
     tables = []
     for stage, (name, zeroed, label) in ablations.items():
         rows = runs.rate_rows([f"eval/{name}", label], in_domain)
-        change = state_facts.get(stage, {}).get("action_change", {})
+        change = _action_change(state_facts, stage, finished[stage])
         note = ""
         if change.get("relative_change_in_contact") is not None:
             overall, in_contact = 100 * change["relative_change"], 100 * change["relative_change_in_contact"]
@@ -157,10 +180,8 @@ def _probe_tables(runs: EvaluationRuns, cfg: StudyConfig, ablations: dict, repla
                                                               for r in range(1, len(labels) + 1))]]
         rows = runs.rate_rows([label for n, labels in dagger_rounds.items() for label in [f"eval/{n}", *labels]],
                               in_domain)
-        facts = state_facts.get("dagger", {})
-        successful = "; ".join(f"{_label(n)} " + ", ".join(f"{r['rollouts']['successes']}/{r['rollouts']['episodes']}"
-                                                          for r in facts[n]["rounds"])
-                               for n in dagger_rounds if n in facts)
+        successful = "; ".join(f"{_label(n)} {_dagger_rollouts(state_facts, n, finished['dagger'])}"
+                               for n in dagger_rounds)
         note = (f"Each round: {cfg.dagger_rollouts} rollouts per connector of each policy (successful, by round: "
                 f"{successful}), labelled by the scripted expert, then {cfg.dagger_epochs} more epochs from the "
                 "previous round's weights on the demos and every round's rollouts so far, failures included")
@@ -217,62 +238,130 @@ def _penetration_table(runs: EvaluationRuns) -> Table:
                  "is not what holds it; through the side walls a too-soft contact would let a misaligned plug in.")
 
 
-def _summary(runs: EvaluationRuns, cfg: StudyConfig, ablations: dict, replanned: list[str], dagger_rounds: dict,
-             state_facts: dict, wall_s: dict) -> dict:
+def _rate_tree(runs: EvaluationRuns, cfg: StudyConfig, ablations: dict, replanned: list[str], dagger_rounds: dict,
+               state_facts: dict, finished: dict[str, list[int]], wall_s: dict) -> dict:
+    """summary.json's sections, each rate a PooledRate."""
     in_domain = cfg.in_domain_connectors
     connector = cfg.finetune_connector
-    summary = {"in_domain": {name: runs.rates(f"eval/{name}", in_domain) for name in POLICIES}}
-    if f"zero_shot/{CONTACTDP}" in runs.records:
-        summary["zero_shot"] = {c: {name: success_rate(runs.group(f"zero_shot/{name}", [c]))
-                                    for name in (VISION_DP, CONTACTDP)} for c in cfg.out_of_domain_connectors}
-    if "finetune" in runs.records:
-        summary["finetune"] = {"connector": connector, "demos": cfg.finetune_demos,
-                               "before": success_rate(runs.group(f"zero_shot/{CONTACTDP}", [connector])),
-                               "after": success_rate(runs.group("finetune", [connector]))}
-    summary["wall_time_s"] = wall_s
+    tree = {"in_domain": {name: runs.rates(f"eval/{name}", in_domain) for name in POLICIES}}
+    if f"zero_shot/{CONTACTDP}" in runs:
+        tree["zero_shot"] = {c: {name: runs.rate(f"zero_shot/{name}", [c]) for name in (VISION_DP, CONTACTDP)}
+                             for c in cfg.out_of_domain_connectors}
+    if "finetune" in runs:
+        tree["finetune"] = {"connector": connector, "demos": cfg.finetune_demos,
+                            "before": runs.rate(f"zero_shot/{CONTACTDP}", [connector]),
+                            "after": runs.rate("finetune", [connector])}
+    tree["wall_time_s"] = wall_s
     for stage, (name, zeroed, label) in ablations.items():
-        summary[stage] = {name: success_rate(runs.group(f"eval/{name}", in_domain)),
-                          f"{name}, {ZEROED[zeroed]} zeroed": success_rate(runs.group(label, in_domain)),
-                          **state_facts.get(stage, {}).get("action_change", {})}
+        tree[stage] = {name: runs.rate(f"eval/{name}", in_domain),
+                       f"{name}, {ZEROED[zeroed]} zeroed": runs.rate(label, in_domain),
+                       **_action_change(state_facts, stage, finished[stage])}
     if replanned:
-        summary["replanning"] = {name: {str(cfg.action_steps): success_rate(runs.group(f"eval/{name}", in_domain)),
-                                        str(cfg.compared_action_steps): success_rate(runs.group(f"replanning/{name}",
-                                                                                         in_domain))}
-                                 for name in replanned}
+        tree["replanning"] = {name: {str(cfg.action_steps): runs.rate(f"eval/{name}", in_domain),
+                                     str(cfg.compared_action_steps): runs.rate(f"replanning/{name}", in_domain)}
+                              for name in replanned}
     if dagger_rounds:
-        summary["dagger"] = {"rollouts_per_connector": cfg.dagger_rollouts, "epochs": cfg.dagger_epochs,
-                             **{name: {"eval": runs.rates(f"eval/{name}", in_domain),
-                                       "rounds": [runs.rates(label, in_domain) for label in labels]}
-                                for name, labels in dagger_rounds.items()}}
+        tree["dagger"] = {"rollouts_per_connector": cfg.dagger_rollouts, "epochs": cfg.dagger_epochs,
+                          **{name: {"eval": runs.rates(f"eval/{name}", in_domain),
+                                    "rounds": [runs.rates(label, in_domain) for label in labels]}
+                             for name, labels in dagger_rounds.items()}}
+    return tree
+
+
+_LEFT_OUT = object()
+
+
+def _projected(tree, leaf: Callable[[PooledRate], object], others: bool):
+    """``tree`` with each PooledRate replaced by ``leaf`` of it (``_LEFT_OUT``: dropped) and every other value kept
+    (``others``) or dropped, with the tables left empty."""
+    if isinstance(tree, PooledRate):
+        return leaf(tree)
+    if isinstance(tree, list):
+        return [_projected(value, leaf, others) for value in tree]
+    if not isinstance(tree, dict):
+        return tree if others else _LEFT_OUT
+    kept = {key: _projected(value, leaf, others) for key, value in tree.items()}
+    kept = {key: value for key, value in kept.items() if value is not _LEFT_OUT}
+    return kept if kept or others else _LEFT_OUT
+
+
+def _summary(tree: dict, finished: dict[str, list[int]]) -> dict:
+    """summary.json: the sections' rates as they always were, then each rate's 95 % interval in the same places
+    under "intervals", the training seeds each stage's rates pool, and each seed's own rates where there are
+    several."""
+    summary = _projected(tree, lambda r: r.rate, others=True)
+    summary["intervals"] = _projected(tree, lambda r: None if r.interval is None else list(r.interval), others=False)
+    summary["interval_method"] = INTERVAL_METHOD
+    summary["training_seeds"] = {stage: seeds for stage, seeds in finished.items() if seeds}
+    seeds = sorted({seed for stage_seeds in finished.values() for seed in stage_seeds})
+    if len(seeds) > 1:
+        summary["per_training_seed"] = {
+            str(seed): _projected(tree, lambda r, seed=seed: r.per_seed.get(seed, _LEFT_OUT), others=False)
+            for seed in seeds}
     return summary
 
 
+def _training_seed_table(runs: EvaluationRuns, cfg: StudyConfig) -> Table | None:
+    """Each evaluation's success per training seed beside the pooled rate; None with one seed throughout."""
+    seeds = sorted({seed for evaluation in runs.runs for seed in runs.training_seeds(evaluation)})
+    if len(seeds) < 2:
+        return None
+    order = [*cfg.in_domain_connectors, *cfg.out_of_domain_connectors, cfg.finetune_connector]
+    rows = []
+    for evaluation in runs.runs:
+        by_seed = runs.seed_records(evaluation)
+        present = {r.metrics.connector for records in by_seed.values() for r in records}
+        connectors = [c for c in dict.fromkeys(order) if c in present]
+        for one in [*connectors, None]:
+            chosen = [one] if one else connectors
+            groups = runs.seed_groups(evaluation, chosen)
+            rows.append([evaluation, one or "all", runs.rate_cell(evaluation, chosen),
+                         *(format_rate(groups[seed]) if seed in groups else "" for seed in seeds)])
+    return Table("Success per training seed, beside every seed's episodes pooled",
+                 ["evaluation", "connector", "all training seeds", *(f"training seed {seed}" for seed in seeds)], rows,
+                 f"Pooled intervals: {INTERVAL_METHOD}; each seed's: Wilson over its episodes.")
+
+
 def write_results(root: Path, results: Path, cfg: StudyConfig, wall_s: dict, environment: dict,
-                  log: Callable[[str], None] = print, state_facts: dict | None = None) -> dict:
+                  log: Callable[[str], None] = print, state_facts: dict | None = None,
+                  finished: dict[str, list[int]] | None = None) -> dict:
+    """The study's tables, summary and record in ``results``; ``finished``: the training seeds that finished each
+    seeded stage (default: seed 0 every stage)."""
     results.mkdir(parents=True, exist_ok=True)
     state_facts = state_facts or {}
+    finished = finished or {stage: [0] for stage in SEEDED_STAGES}
     # Spawned, not forked: the study process has run torch, whose thread pools a fork would inherit.
     with ProcessPoolExecutor(max_workers=cfg.workers, mp_context=multiprocessing.get_context("spawn")) as pool:
         runs = EvaluationRuns(root, pool)
-        ablations, replanned, dagger_rounds = _load_runs(root, cfg, runs)
+        ablations, replanned, dagger_rounds = _load_runs(root, cfg, runs, finished)
 
+    per_seed = _training_seed_table(runs, cfg)
     tables = [*_paper_tables(runs, cfg),
-              *_probe_tables(runs, cfg, ablations, replanned, dagger_rounds, state_facts),
+              *_probe_tables(runs, cfg, ablations, replanned, dagger_rounds, state_facts, finished),
+              *([("training_seeds", per_seed)] if per_seed else []),
               ("failures", _failure_table(runs)), ("in_hand_shift", _in_hand_shift_table(runs)),
               ("penetration", _penetration_table(runs))]
-    markdown = [f"# Study results\n\nGenerated by `{environment['command']}`; settings in `run_info.json`.\n"]
+    markdown = [f"# Study results\n\nGenerated by `{environment['command']}`; settings in `run_info.json`. "
+                f"Success rates pool the episodes of every training seed that finished the stage (training seeds: "
+                f"{_seeds_by_stage(finished)}); intervals: {INTERVAL_METHOD}.\n"]
     for name, table in tables:
         markdown.append(table.to_markdown())
         _write_text(results / f"{name}.csv", table.to_csv())
     _write_text(results / "tables.md", "\n\n".join(markdown) + "\n")
 
-    summary = _summary(runs, cfg, ablations, replanned, dagger_rounds, state_facts, wall_s)
+    summary = _summary(_rate_tree(runs, cfg, ablations, replanned, dagger_rounds, state_facts, finished, wall_s),
+                       finished)
     _write_text(results / "summary.json", json.dumps(summary, indent=2))
     _write_text(results / "run_info.json", json.dumps({"environment": environment, "study": asdict(cfg),
-                                                       "seeds": _seeds(cfg), "wall_time_s": wall_s}, indent=2))
+                                                       "seeds": _seeds(cfg, finished), "wall_time_s": wall_s},
+                                     indent=2))
     _plots(runs, results / "report", log)
     log(f"results: {results / 'tables.md'}")
     return summary
+
+
+def _seeds_by_stage(finished: dict[str, list[int]]) -> str:
+    return "; ".join(f"{stage} {', '.join(map(str, seeds))}" for stage, seeds in finished.items() if seeds)
 
 
 def _write_text(path: Path, text: str) -> None:
@@ -281,12 +370,12 @@ def _write_text(path: Path, text: str) -> None:
     os.replace(tmp, path)
 
 
-def _seeds(cfg: StudyConfig) -> dict:
+def _seeds(cfg: StudyConfig, finished: dict[str, list[int]]) -> dict:
     seeds = {"demos": f"{cfg.seed}..{cfg.seed + cfg.demos_per_connector - 1} per connector",
              "evaluation": f"{cfg.eval_seed}..{cfg.eval_seed + cfg.eval_episodes - 1} per connector",
              "probes": f"{cfg.eval_seed}..{cfg.eval_seed + cfg.episodes_per_probe - 1} per connector",
              "finetune_demos": f"{FINETUNE_SEED}..{FINETUNE_SEED + cfg.finetune_demos - 1}",
-             "training": cfg.seed}
+             "training_seeds": {stage: seeds for stage, seeds in finished.items() if seeds}}
     if cfg.dagger_rollouts:
         seeds["dagger_rollouts"] = [f"{dagger_seed(r)}..{dagger_seed(r) + cfg.dagger_rollouts - 1} per connector"
                                     for r in range(1, cfg.dagger_rounds + 1)]
@@ -294,11 +383,13 @@ def _seeds(cfg: StudyConfig) -> dict:
 
 
 def _plots(runs: EvaluationRuns, out: Path, log: Callable[[str], None]) -> None:
-    """cdp-report's comparison of the in-domain runs (success per connector, Fz traces, peaks)."""
-    inputs = [RunInput(_label(name), runs.root / "eval" / name) for name in POLICIES]
+    """cdp-report's comparison of the in-domain runs (success per connector, Fz traces, peaks), each policy's
+    training seeds together."""
+    inputs = [RunInput(_label(name), training_seed_root(runs.root, seed) / "eval" / name)
+              for name in POLICIES for seed in runs.training_seeds(f"eval/{name}")]
     left_out = [left for run in inputs for left in find_episodes(run)[1]]
-    records = [replace(r, metrics=replace(r.metrics, run=_label(name)))
-               for name in POLICIES for r in runs.records[f"eval/{name}"]]
+    records = [replace(r, metrics=replace(r.metrics, run=_label(name))) for name in POLICIES
+               for records in runs.seed_records(f"eval/{name}").values() for r in records]
     options = ReportOptions(group_by=("connector", "run"), compare=True, paper_reference=True)
     write_report(build_content(inputs, records, left_out, options), out)
     log(f"plots: {out / 'report.html'}")

@@ -87,6 +87,14 @@ def test_quick_study_runs_every_stage_resumes_and_feeds_the_notebook(tmp_path, m
         resumed = json.loads((tmp_path / "study" / "dagger" / name / "policy" / "train_config.json").read_text())
         assert resumed["train_on_failures"] and resumed["init"].endswith(f"policies/{name}/best_checkpoint")
     assert set(summary["wall_time_s"]) >= {"demos", "dataset", "train", "eval", "zero_shot", "finetune"}
+    # Every rate has its 95 % interval in the same place under "intervals".
+    intervals = summary["intervals"]
+    assert intervals["in_domain"].keys() == summary["in_domain"].keys() and intervals["zero_shot"].keys() == summary[
+        "zero_shot"].keys()
+    assert set(intervals["finetune"]) == {"before", "after"} and len(intervals["dagger"]["vision+force"]["rounds"]) == 1
+    assert set(intervals["force_ablation"]) == {"vision+force", "vision+force, wrench zeroed"}
+    low, high = intervals["replanning"]["vision"]["8"]
+    assert low <= summary["replanning"]["vision"]["8"] <= high
     for name in ("tables.md", "table1_ablation.csv", "table2_overall.csv", "table3_finetune.csv",
                  "table4_zero_shot.csv", "force_ablation.csv", "tactile_ablation.csv", "replanning.csv", "dagger.csv",
                  "run_info.json",

@@ -78,9 +78,10 @@ def test_set_overrides_any_field_of_a_user_study_file(tmp_path):
                                                                      f'out = "{tmp_path / "run"}"'))
     cfg = load_study(path, ["epochs=3", "checkpoint=best", "policy_overrides.lr=1e-4", "finetune_lr=none",
                             "sim_settings.physics.grasp_tilt_stiffness_nm_per_rad=0.3", "finetune_frozen=[]",
-                            "dagger_expert_overrides.upright_in_socket_m=0.0005", "probe_episodes=1"])
-    assert (cfg.out, cfg.epochs, cfg.checkpoint, cfg.finetune_lr, cfg.finetune_frozen, cfg.probe_episodes) == (
-        str(tmp_path / "run"), 3, "best", None, (), 1)
+                            "dagger_expert_overrides.upright_in_socket_m=0.0005", "probe_episodes=1",
+                            "training_seeds=[1, 2]"])
+    assert (cfg.out, cfg.epochs, cfg.checkpoint, cfg.finetune_lr, cfg.finetune_frozen, cfg.probe_episodes,
+            cfg.training_seeds) == (str(tmp_path / "run"), 3, "best", None, (), 1, (1, 2))
     assert dict(cfg.policy_overrides)["lr"] == 1e-4 and dict(cfg.policy_overrides)["prediction_type"] == "sample"
     assert cfg.sim_settings == {"physics": {"grasp_tilt_stiffness_nm_per_rad": 0.3}}
     assert cfg.dagger_expert_overrides == ("upright_in_socket_m=0.0005",)
@@ -101,6 +102,8 @@ def test_set_overrides_any_field_of_a_user_study_file(tmp_path):
                                         "demos, dataset,"),
     (None, ['in_domain=["nope"]'], "--set in_domain=[\"nope\"]: in_domain: nope: unknown connector"),
     (None, ["in_domain=[]"], "--set in_domain=[]: in_domain must name at least one connector"),
+    (None, ["training_seeds=[0, 0]"], "--set training_seeds=[0, 0]: training_seeds must be distinct seeds of at "
+                                      "least 0, not [0, 0]"),
     (None, ["sim_profile=v9"], "--set sim_profile=v9: sim_profile: v9: no such settings file or shipped profile"),
     (None, ["sim_profile=v2", "sim_settings.latch.detent_force_n=0"], "--set sim_settings.latch.detent_force_n=0: "
                                                                       "task: success = 'latched' needs a latch"),
