@@ -8,7 +8,8 @@ from pathlib import Path
 
 import click
 
-from cdp_train.study.config import STUDIES_DIR, load_study, shipped_study_names, study_description
+from cdp_train.study.config import STUDIES_DIR, load_study, shipped_study_names, study_description, study_file
+from cdp_train.study.lock import LOCK_SUFFIX, TestRangeLock
 from cdp_train.study.protocol import STAGES
 from cdp_train.study.stages import Study
 
@@ -41,8 +42,11 @@ def _shipped_studies() -> str:
               help="With --backend ray: the cluster's address (default: a Ray started on this machine).")
 @click.option("--stages", default=None, help=f"Comma-separated stages to run (default: the study's stages; all of "
                                             f"them, {','.join(STAGES)}, unless its file names fewer).")
+@click.option("--rerun-test", is_flag=True,
+              help=f"Evaluate on test seeds although the study evaluated on them with other settings; the study's "
+                   f"lock (<study>{LOCK_SUFFIX} beside its file) and its results record the reuse of the test set.")
 def main(study: str, settings: tuple[str, ...], out: Path | None, results: Path | None, workers: int | None,
-         backend: str | None, address: str | None, stages: str) -> None:
+         backend: str | None, address: str | None, stages: str, rerun_test: bool) -> None:
     """Run (or resume) STUDY, a shipped study's name or a study .toml file; a rerun skips the stages that
     are done."""
     chosen = None if stages is None else tuple(s.strip() for s in stages.split(",") if s.strip())
@@ -60,7 +64,8 @@ def main(study: str, settings: tuple[str, ...], out: Path | None, results: Path 
         from cdp_data.ray_backend import check_backend
 
         check_backend(cfg.backend, cfg.ray_address)
-        Study(cfg, log=lambda line: click.echo(line, err=True)).run(chosen or cfg.study_stages)
+        lock = TestRangeLock(study_file(study), rerun_test)
+        Study(cfg, log=lambda line: click.echo(line, err=True), test_lock=lock).run(chosen or cfg.study_stages)
     except (ValueError, CheckpointError) as err:
         _fail(str(err))
 

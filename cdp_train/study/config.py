@@ -171,6 +171,13 @@ class StudyConfig:
         return dataclass_from_dict(SimConfig, tables, source, prefix="sim_settings.")
 
     @property
+    def evaluation_seeds(self) -> range:
+        """The episode seeds the study's evaluations use on each connector (the protocol's, the probes', the DAgger
+        rounds')."""
+        episodes = max(self.eval_episodes, self.episodes_per_probe, self.dagger_interim_eval_episodes or 0)
+        return range(self.eval_seed, self.eval_seed + episodes)
+
+    @property
     def study_stages(self) -> tuple[str, ...]:
         """The study's stages in protocol order."""
         return tuple(stage for stage in STAGES if self.stages is None or stage in self.stages)
@@ -229,6 +236,11 @@ class StudyConfig:
 def settings_record(cfg: StudyConfig) -> dict[str, Any]:
     """The study's settings as JSON values, as stages.json records them."""
     return json.loads(json.dumps(asdict(cfg)))
+
+
+def result_settings(cfg: StudyConfig) -> dict[str, Any]:
+    """The settings the study's results depend on: all but the RUN_SETTINGS."""
+    return {name: value for name, value in settings_record(cfg).items() if name not in RUN_SETTINGS}
 
 
 def _merged(base: dict, over: dict) -> dict:

@@ -29,6 +29,7 @@ from cdp_data.drivers import DriverSpec
 from cdp_sim.config import POLICY_RATE_HZ
 from cdp_train.study.action_change import action_change_when_zeroed
 from cdp_train.study.config import RUN_SETTINGS, StudyConfig, settings_record
+from cdp_train.study.lock import TestRangeLock
 from cdp_train.study.protocol import (
     ABLATIONS,
     CONTACTDP,
@@ -56,11 +57,18 @@ STAGE_SETTINGS = {"finetune": ("finetune_demos", "finetune_epochs", "finetune_co
 # one reruns the stage, keeping its finished rounds and episodes.
 STAGE_EXTENDABLE = {"dagger": ("dagger_rounds", "dagger_interim_eval_episodes")}
 RESULTS_NEED = ("eval",)  # the tables of the other stages are written where those stages are done
+TRAINING_STAGES = ("demos", "dataset", "train")  # they evaluate nothing, so the test-range lock lets them be
 
 
 class Study:
-    def __init__(self, cfg: StudyConfig, log: Callable[[str], None] = print):
+    """A study run in its directory ``cfg.out``; ``test_lock``: the study file's test-range lock, which cdp-study
+    holds it to."""
+
+    def __init__(self, cfg: StudyConfig, log: Callable[[str], None] = print, test_lock: TestRangeLock | None = None):
+        if test_lock is not None:
+            test_lock.check(cfg)  # before anything is written
         self.cfg = cfg
+        self.test_lock = test_lock
         self.sim = cfg.sim_config()
         self.in_domain, self.out_of_domain = cfg.in_domain_connectors, cfg.out_of_domain_connectors
         self.root = Path(cfg.out)
@@ -128,6 +136,8 @@ class Study:
                 if self._done(name) and stage != "results":  # results are cheap and always rewritten
                     self.log(f"[{name}] done already ({self.state['stages'][name]['wall_s']} s), skipped")
                     continue
+                if self.test_lock is not None and stage not in TRAINING_STAGES:
+                    self.test_lock.record(self.cfg)
                 self.log(f"[{name}] running")
                 start = time.perf_counter()
                 facts = getattr(self, f"stage_{stage}")(*(() if seed is None else (seed,))) or {}
@@ -311,7 +321,7 @@ class Study:
                     for stage in SEEDED_STAGES}
         wall = {name: facts["wall_s"] for name, facts in done.items() if name != "results"}  # in the order run
         write_results(self.root, Path(self.cfg.results), self.cfg, wall, _environment(), self.log, state_facts=done,
-                      finished=finished)
+                      finished=finished, test_set=self.test_lock.summary(self.cfg) if self.test_lock else None)
         return {}
 
 
