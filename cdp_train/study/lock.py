@@ -79,7 +79,7 @@ class TestRangeLock:
         runs.append({"settings_digest": table_digest(settings), "first_evaluated": datetime.now(UTC).isoformat(
             timespec="seconds"), "reuse": bool(runs), "settings": settings})
         tmp = self.path.with_name(f"{self.path.name}.tmp")
-        tmp.write_text(json.dumps({"study": str(self.study_file), "test_runs": runs}, indent=1) + "\n")
+        tmp.write_text(json.dumps({"study": _shown(self.study_file), "test_runs": runs}, indent=1) + "\n")
         os.replace(tmp, self.path)
 
     def summary(self, cfg: StudyConfig) -> dict | None:

@@ -22,7 +22,8 @@ import platform
 import shutil
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 from cdp_data.drivers import DriverSpec
@@ -57,6 +58,7 @@ STAGE_SETTINGS = {"finetune": ("finetune_demos", "finetune_epochs", "finetune_co
 # one reruns the stage, keeping its finished rounds and episodes.
 STAGE_EXTENDABLE = {"dagger": ("dagger_rounds", "dagger_interim_eval_episodes")}
 RESULTS_NEED = ("eval",)  # the tables of the other stages are written where those stages are done
+STUDY_LOCK = ".study.lock"
 TRAINING_STAGES = ("demos", "dataset", "train")  # they evaluate nothing, so the test-range lock lets them be
 
 
@@ -75,6 +77,24 @@ class Study:
         self.log = log
         self.root.mkdir(parents=True, exist_ok=True)
         self._state_path = self.root / "stages.json"
+        with self._held():
+            self._read_state()
+
+    @contextmanager
+    def _held(self) -> Iterator[None]:
+        """Held while this invocation reads or writes stages.json: two at once (e.g. two training seeds run into the
+        same directory) would each overwrite what the other recorded."""
+        import fcntl
+
+        with (self.root / STUDY_LOCK).open("a") as lock:
+            try:
+                fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                raise ValueError(f"{self.root}: another cdp-study is running in this directory; wait for it to "
+                                 "finish") from None
+            yield
+
+    def _read_state(self) -> None:
         try:
             self.state = json.loads(self._state_path.read_text()) if self._state_path.is_file() else {}
         except json.JSONDecodeError as err:
@@ -130,6 +150,12 @@ class Study:
 
     def run(self, stages: tuple[str, ...] = STAGES) -> dict:
         """Run these stages, each seeded one once per training seed."""
+        with self._held():
+            self._read_state()  # with what another invocation may have done since
+            self._run(stages)
+        return self.state
+
+    def _run(self, stages: tuple[str, ...]) -> None:
         for stage in stages:
             for seed in self.cfg.training_seeds if stage in SEEDED_STAGES else (None,):
                 name = stage if seed is None else for_training_seed(stage, seed)
@@ -143,7 +169,6 @@ class Study:
                 facts = getattr(self, f"stage_{stage}")(*(() if seed is None else (seed,))) or {}
                 self._mark(name, time.perf_counter() - start, **facts)
                 self.log(f"[{name}] finished in {time.perf_counter() - start:.0f} s")
-        return self.state
 
     # ---------------------------------------------------------------- stages
     def _collect(self, out: Path, connectors, episodes: int, seed: int, driver: DriverSpec | str) -> dict:

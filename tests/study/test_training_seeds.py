@@ -102,6 +102,19 @@ def test_a_study_whose_policies_trained_with_another_demo_seed_before_training_s
         Study(cfg)
 
 
+def test_an_invocation_into_a_study_directory_another_is_running_in_is_refused(tmp_path):
+    import fcntl
+
+    cfg = dataclasses.replace(load_study("quick"), out=str(tmp_path / "study"), training_seeds=(1,))
+    study = Study(cfg)
+    with (tmp_path / "study" / ".study.lock").open("a") as held:
+        fcntl.flock(held, fcntl.LOCK_EX | fcntl.LOCK_NB)  # as another training seed's invocation holds it
+        for start in (lambda: Study(dataclasses.replace(cfg, training_seeds=(2,))), lambda: study.run(("demos",))):
+            with pytest.raises(ValueError, match="another cdp-study is running in this directory"):
+                start()
+    assert not (tmp_path / "study" / "demos").exists()
+
+
 def test_one_training_seed_gets_the_wilson_interval_and_several_a_bootstrap_that_contains_it():
     assert success_interval([(45, 50)]) == success_interval([(45, 50), (0, 0)]) == wilson_interval(45, 50)
     pooled = wilson_interval(135, 150)
