@@ -39,6 +39,9 @@ class DemonstratorConfig:
     force_guidance_m_per_n: float = 0.0002
     force_guidance_max_m: float = 0.001  # per step
     approach_speed_m_s: float = 0.01
+    # The fastest the hand slides sideways while aligning, the plug pressed onto the socket face; inf: only the
+    # controller's step limit.
+    align_speed_m_s: float = float("inf")
     insertion_speed_m_s: float = 0.01
     mated_margin_m: float = 0.0005  # z_th: insertion is done when z_r < mated height + this
     # The thresholds act on the median Fz of the wrench samples in this window before each step.
@@ -63,6 +66,8 @@ class DemonstratorConfig:
     def __post_init__(self) -> None:
         if self.perturbation_std_m < 0 or self.upright_in_socket_m < 0:
             raise ValueError("demonstrator: perturbation_std_m and upright_in_socket_m must be >= 0")
+        if self.align_speed_m_s <= 0:
+            raise ValueError("demonstrator: align_speed_m_s must be > 0 (inf for no limit)")
 
 
 @dataclass
@@ -149,6 +154,9 @@ class ScriptedDemonstrator:
         error = self._tip_error_xy if c.align_actual_tip and not in_socket else tcp[:2] - self._aligned_xy
         action[:2] = -gain * error + guidance
         if self.phase == "alignment":
+            lateral = np.hypot(*action[:2])
+            if lateral > c.align_speed_m_s * self.dt_s:
+                action[:2] *= c.align_speed_m_s * self.dt_s / lateral
             # Force control on z: put the compliant axis' target where its spring presses press_force_n.
             action[2] = (tcp[2] - c.press_force_n / self.stiffness_z) - target[2]
         elif tcp[2] > self._mated_z + c.mated_margin_m:

@@ -311,3 +311,29 @@ def test_the_slip_stops_after_its_travel_so_pressing_on_raises_the_force_to_the_
     assert stopped < slid / 2 and reason == "force_limit" and stopped_fz > 20  # against the stop the force rises
     with pytest.raises(ValueError, match="grasp_slip_travel_m"):
         PhysicsConfig(grasp_slip_travel_m=0.0)
+
+
+def test_demonstrator_slides_no_faster_than_its_align_speed_so_the_alignment_lasts():
+    cfg = load_sim_config("v2")
+
+    def alignment_steps(option: str) -> list[np.ndarray]:
+        env = InsertionEnv("te_mini_umnl_6", cfg)
+        obs, info = env.reset(seed=500_001)  # the socket 2.3 mm off the start
+        demonstrator = make_scripted_driver(env, f"v2{option}")
+        demonstrator.reset(obs, info)
+        lateral = []
+        for _ in range(200):
+            step = demonstrator.act(obs, info)
+            if step.phase == "insertion":
+                break
+            if step.phase == "alignment":
+                lateral.append(step.action[:2])
+            obs, _, terminated, truncated, info = env.step(step.action)
+            assert not (terminated or truncated)
+        env.close()
+        return lateral
+
+    capped, free = alignment_steps(",align_speed_m_s=0.001"), alignment_steps("")
+    assert max(np.hypot(*a) for a in capped) <= 0.001 / cfg.controller.policy_rate_hz + 1e-12
+    assert max(np.hypot(*a) for a in free) > 0.0003
+    assert len(capped) >= 2 * len(free)
