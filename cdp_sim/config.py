@@ -30,6 +30,9 @@ class PhysicsConfig:
     solimp: tuple[float, float, float] = (0.95, 0.99, 0.0005)
     impratio: float = 10.0
     friction: float = 0.3  # plug–socket sliding friction (nylon on nylon)
+    # Where a socket wall meets its key slot's piece, both pieces' tops ramp down over this length (1:10), so a plug
+    # sliding along the face is not caught at the seam (cdp_sim/scene.py). 0: flush pieces (v1).
+    seam_ramp_m: float = 0.0
     # The grasp is two 2 mm gels (shear modulus ~0.1 MPa) over ~1 cm² of contact each, so in hand it is
     # compliant. Shear along the pad surface (x and z): G·A/t for both pads, ~1e4 N/m; inf holds the plug
     # rigidly there. Twist about the pad normal: G·J/t estimates ~0.1 N·m/rad; at 0.5 the scripted
@@ -53,6 +56,8 @@ class PhysicsConfig:
     def __post_init__(self) -> None:
         if self.dt_s <= 0 or self.solref_timeconst_s < 2 * self.dt_s:
             raise ValueError("physics: need dt_s > 0 and solref_timeconst_s >= 2 * dt_s")
+        if self.seam_ramp_m < 0:
+            raise ValueError("physics: seam_ramp_m must be >= 0")
         if self.grasp_tilt_stiffness_nm_per_rad <= 0 or self.grasp_shear_stiffness_n_per_m <= 0:
             raise ValueError("physics: grasp_tilt_stiffness_nm_per_rad and grasp_shear_stiffness_n_per_m must be > 0")
         if self.grasp_slip_force_n <= 0:

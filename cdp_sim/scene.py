@@ -28,6 +28,7 @@ PLUG_BITS = 'contype="2" conaffinity="1"'
 VISUAL_BITS = 'contype="0" conaffinity="0"'
 
 FLOOR_GAP_M = 0.5 * MM  # socket floor sits this far below full mating depth
+SEAM_RAMP_SLOPE = 0.1  # a key-slot seam's ramp drops this much per metre of its length
 PIN_LENGTH_OF_MATING = 0.6  # the socket's pins stand this fraction of the mating depth
 PLUG_MASS_KG = 0.005
 GRIPPER_MASS_KG = 0.3
@@ -98,8 +99,9 @@ def _wall_intervals(lo: float, hi: float, gaps: list[tuple[float, float]]) -> li
 class _SocketBuilder:
     """Walls with key slots and a 45° entry chamfer, a floor, a base and (visual) pins."""
 
-    def __init__(self, spec: ConnectorSpec):
+    def __init__(self, spec: ConnectorSpec, seam_ramp_m: float = 0.0):
         self.spec = spec
+        self.seam_ramp_m = seam_ramp_m
         self.meshes: list[str] = []
         self.geoms: list[str] = []
         self.c = spec.clearance_mm * MM
@@ -144,19 +146,30 @@ class _SocketBuilder:
             g0, g1 = k.offset_mm * MM - k.width_mm * MM / 2 - c, k.offset_mm * MM + k.width_mm * MM / 2 + c
             gaps.append((g0, g1))
             back_n0 = inner + k.depth_mm * MM + c
-            self._wall_piece(f"slot_{side}_{len(gaps)}", along_x, sign, (g0, g1), back_n0, inner + t, 0.0, False)
+            self._wall_piece(f"slot_{side}_{len(gaps)}", along_x, sign, (g0, g1), back_n0, inner + t, 0.0, False,
+                             (True, True))
+        edges = {g for gap in gaps for g in gap}
         for i, (u0, u1) in enumerate(_wall_intervals(-half_len, half_len, gaps)):
-            self._wall_piece(f"wall_{side}_{i}", along_x, sign, (u0, u1), inner, inner + t, ch, True)
+            self._wall_piece(f"wall_{side}_{i}", along_x, sign, (u0, u1), inner, inner + t, ch, True,
+                             (u0 in edges, u1 in edges))
 
-    def _wall_piece(self, name, along_x, sign, u_range, n0, n1, chamfer, inner_face_chamfered) -> None:
+    def _wall_piece(self, name, along_x, sign, u_range, n0, n1, chamfer, inner_face_chamfered,
+                    at_key_slot=(False, False)) -> None:
         """A wall block spanning u in u_range and n in [n0, n1], from the floor to the mouth, whose
-        inner top edge is bevelled by ``chamfer`` (as a convex prism on top of a box)."""
+        inner top edge is bevelled by ``chamfer`` (as a convex prism on top of a box). Ends that meet a key
+        slot's piece get a shallow ramp down (``seam_ramp_m`` long), where the pieces are one moulding."""
         u0, u1 = u_range
         depth, s = self.depth, self.spec
 
         def world(u, n, z):
             return (u, sign * n, z) if along_x else (sign * n, u, z)
 
+        ramp = self.seam_ramp_m
+        ramped = tuple(end and ramp > 0 for end in at_key_slot)
+        if any(ramped):
+            self._ramped_wall_piece(name, along_x, world, u_range, (n0, n1),
+                                    chamfer if inner_face_chamfered else 0.0, ramped)
+            return
         box_top = -chamfer if inner_face_chamfered else 0.0
         cu, cn, cz = (u0 + u1) / 2, (n0 + n1) / 2, (box_top - depth) / 2
         hu, hn, hz = (u1 - u0) / 2, (n1 - n0) / 2, (box_top + depth) / 2
@@ -170,6 +183,33 @@ class _SocketBuilder:
         verts = [world(u, n, z) for u in (u0, u1) for n, z in section]
         self.meshes.append(f'<mesh name="{name}_bevel" vertex="{_f(*np.ravel(verts))}"/>')
         self.geoms.append(f'<geom name="{name}_bevel" type="mesh" mesh="{name}_bevel" rgba="{_f(*s.socket_rgba)}" '
+                          f'{SOCKET_BITS} group="0" class="socket"/>')
+
+    def _ramped_wall_piece(self, name, along_x, world, u_range, n_range, chamfer, ramped) -> None:
+        """A wall piece as ``_wall_piece`` builds it, its top lowered by a tenth of the ramp's length at the ramped
+        ends. Two pieces meeting flush at the face leave the face of the next one exposed to a plug sliding
+        across the seam by its contact depth (MuJoCo's soft contacts let it sink ~0.3 µm): it catches there, a
+        snag a one-piece moulding does not have."""
+        (u0, u1), (n0, n1), s = u_range, n_range, self.spec
+        ramp = self.seam_ramp_m
+        drop = SEAM_RAMP_SLOPE * ramp
+        cap = max(chamfer, 2 * drop)
+        box_top = -cap
+        cu, cn, cz = (u0 + u1) / 2, (n0 + n1) / 2, (box_top - self.depth) / 2
+        hu, hn, hz = (u1 - u0) / 2, (n1 - n0) / 2, (box_top + self.depth) / 2
+        self.geoms.append(_box(name, world(cu, cn, cz), (hu, hn, hz) if along_x else (hn, hu, hz), s.socket_rgba,
+                               SOCKET_BITS, 0, "socket"))
+
+        def section(top: float) -> list[tuple[float, float]]:  # (n, z), the inner edge bevelled by the chamfer
+            return [(n0, -cap), (n1, -cap), (n1, top), (n0 + max(chamfer + top, 0.0), top)]
+
+        stations = [(u0, -drop if ramped[0] else 0.0)]
+        stations += [(u0 + ramp, 0.0)] if ramped[0] else []
+        stations += [(u1 - ramp, 0.0)] if ramped[1] else []
+        stations += [(u1, -drop if ramped[1] else 0.0)]
+        verts = [world(u, n, z) for u, top in stations for n, z in section(top)]
+        self.meshes.append(f'<mesh name="{name}_top" vertex="{_f(*np.ravel(verts))}"/>')
+        self.geoms.append(f'<geom name="{name}_top" type="mesh" mesh="{name}_top" rgba="{_f(*s.socket_rgba)}" '
                           f'{SOCKET_BITS} group="0" class="socket"/>')
 
 
@@ -308,7 +348,7 @@ def build_scene_xml(spec: ConnectorSpec, cfg: SimConfig) -> str:
     """The MJCF text of the insertion scene for ``spec``."""
     p, ctl = cfg.physics, cfg.controller
     layout = scene_layout(spec, cfg)
-    meshes, socket_geoms = _SocketBuilder(spec).build()
+    meshes, socket_geoms = _SocketBuilder(spec, p.seam_ramp_m).build()
     mass = ctl.carriage_mass_kg + GRIPPER_MASS_KG + PLUG_MASS_KG
 
     def servo(joint: str, kp: float) -> str:

@@ -333,7 +333,38 @@ def test_demonstrator_slides_no_faster_than_its_align_speed_so_the_alignment_las
         env.close()
         return lateral
 
-    capped, free = alignment_steps(",align_speed_m_s=0.001"), alignment_steps("")
+    capped, free = alignment_steps(",align_speed_m_s=0.001"), alignment_steps(",align_speed_m_s=Infinity")
     assert max(np.hypot(*a) for a in capped) <= 0.001 / cfg.controller.policy_rate_hz + 1e-12
     assert max(np.hypot(*a) for a in free) > 0.0003
     assert len(capped) >= 2 * len(free)
+
+
+def test_a_plug_slid_slowly_over_a_key_slot_seam_is_not_caught_there():
+    """USB-A, socket 2.3 mm off (development seed 500 007): sliding at 1.5 mm/s, the housing's side reaches the
+    seam between the +y wall and its key slot's piece. Flush pieces catch it by its contact depth, the tip stays,
+    and the plug tilts in hand as the hand slides on; with the seams ramped the tip follows the hand in."""
+    v2 = load_sim_config("v2")
+
+    def slide(cfg, whole_episode: bool):
+        env = InsertionEnv("usb_a", cfg)
+        obs, info = env.reset(seed=500_007)
+        start = np.array(info["privileged"]["plug_in_gripper_quat_wxyz"])
+        demonstrator = make_scripted_driver(env, "v2,align_speed_m_s=0.0015")
+        demonstrator.reset(obs, info)
+        tilt_deg, done = 0.0, False
+        while not done:
+            step = demonstrator.act(obs, info)
+            if step.phase == "insertion" and not whole_episode:
+                break
+            obs, _, terminated, truncated, info = env.step(step.action)
+            quat = np.asarray(info["privileged"]["plug_in_gripper_quat_wxyz"])
+            tilt_deg = max(tilt_deg, np.degrees(2 * np.arccos(min(1.0, abs(float(quat @ start))))))
+            done = terminated or truncated
+        env.close()
+        return tilt_deg, info.get("termination_reason")
+
+    flush_tilt, _ = slide(replace(v2, physics=replace(v2.physics, seam_ramp_m=0.0)), whole_episode=False)
+    ramped_tilt, reason = slide(v2, whole_episode=True)
+    assert v2.physics.seam_ramp_m > 0
+    assert flush_tilt > 2.5
+    assert ramped_tilt < 1.5 and reason == "success"
