@@ -8,7 +8,7 @@ from cdp_sim.config import SimConfig, load_sim_config
 from cdp_sim.connectors import shipped_connector_names
 from cdp_sim.demonstrator import DemonstratorConfig
 from cdp_sim.errors import ConfigError
-from cdp_sim.seeds import DEVELOPMENT
+from cdp_sim.seeds import DEVELOPMENT, TEST, TRAINING
 from cdp_sim.tomlconfig import dataclass_from_dict, read_toml
 from cdp_train.configuration import PolicyConfig
 from cdp_train.study.cli import main as study_main
@@ -19,8 +19,8 @@ REPO = Path(__file__).parents[2]
 SHIPPED = sorted(STUDIES_DIR.glob("*.toml"))
 
 
-def test_the_shipped_studies_are_the_six_files():
-    assert shipped_study_names() == ["full", "pilot_v2", "quick", "soft_gel", "upright", "upright_2h",
+def test_the_shipped_studies_are_the_eight_files():
+    assert shipped_study_names() == ["full", "paper", "pilot_v2", "quick", "soft_gel", "upright", "upright_2h",
                                      "upright_4rounds"]
 
 
@@ -70,6 +70,19 @@ def test_a_study_on_a_simulator_profile_takes_its_simulator_and_demonstrator_wit
     assert (load_study("quick").action_steps, load_study("quick").compared_action_steps) == (1, 8)
     assert cfg.study_stages == ("demos", "dataset", "train", "eval", "replanning", "results")
     assert load_study("quick").study_stages == STAGES
+
+
+def test_the_headline_study_is_the_papers_protocol_on_three_training_seeds_and_the_test_range():
+    cfg = load_study("paper")
+    assert cfg.sim_profile == "v2" and cfg.demonstrator == "scripted:v2"
+    assert (cfg.action_steps, cfg.epochs, cfg.batch_size, cfg.demos_per_connector) == (8, 10, 64, 100)
+    assert cfg.policy_overrides == () and cfg.tactile_policy_overrides == ()  # the preset's paper settings
+    assert cfg.training_seeds == (0, 1, 2)
+    assert cfg.seed in TRAINING and cfg.seed + cfg.demos_per_connector - 1 in TRAINING
+    assert cfg.eval_seed in TEST and cfg.eval_seed + cfg.eval_episodes - 1 in TEST
+    assert {"replanning", "dagger"}.isdisjoint(cfg.study_stages)  # extensions: their own studies
+    assert set(OUT_OF_DOMAIN) < set(cfg.out_of_domain_connectors)  # and the recoloured variants
+    assert {"te_micro_mnl_6_white", "usb_a_white"} <= set(cfg.out_of_domain_connectors)
 
 
 def test_set_overrides_any_field_of_a_user_study_file(tmp_path):
@@ -124,7 +137,7 @@ def test_a_bad_study_file_or_setting_is_one_line_naming_it(tmp_path, change, set
 
 
 def test_an_unknown_study_name_lists_the_shipped_ones():
-    with pytest.raises(ConfigError, match="unknown study .shipped: full, pilot_v2, quick, soft_gel"):
+    with pytest.raises(ConfigError, match="unknown study .shipped: full, paper, pilot_v2, quick, soft_gel"):
         load_study("../quick")
 
 
