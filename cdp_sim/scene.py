@@ -159,7 +159,7 @@ class _SocketBuilder:
         inner top edge is bevelled by ``chamfer`` (as a convex prism on top of a box). Ends that meet a key
         slot's piece get a shallow ramp down (``seam_ramp_m`` long), where the pieces are one moulding."""
         u0, u1 = u_range
-        depth, s = self.depth, self.spec
+        s = self.spec
 
         def world(u, n, z):
             return (u, sign * n, z) if along_x else (sign * n, u, z)
@@ -170,12 +170,7 @@ class _SocketBuilder:
             self._ramped_wall_piece(name, along_x, world, u_range, (n0, n1),
                                     chamfer if inner_face_chamfered else 0.0, ramped)
             return
-        box_top = -chamfer if inner_face_chamfered else 0.0
-        cu, cn, cz = (u0 + u1) / 2, (n0 + n1) / 2, (box_top - depth) / 2
-        hu, hn, hz = (u1 - u0) / 2, (n1 - n0) / 2, (box_top + depth) / 2
-        centre = world(cu, cn, cz)
-        half = (hu, hn, hz) if along_x else (hn, hu, hz)
-        self.geoms.append(_box(name, centre, half, s.socket_rgba, SOCKET_BITS, 0, "socket"))
+        self._block(name, along_x, world, u_range, (n0, n1), -chamfer if inner_face_chamfered else 0.0)
         if not (inner_face_chamfered and chamfer > 0):
             return
         # Trapezoid cross-section (n, z): inner edge bevelled from (n0, -ch) up to (n0 + ch, 0).
@@ -184,6 +179,14 @@ class _SocketBuilder:
         self.meshes.append(f'<mesh name="{name}_bevel" vertex="{_f(*np.ravel(verts))}"/>')
         self.geoms.append(f'<geom name="{name}_bevel" type="mesh" mesh="{name}_bevel" rgba="{_f(*s.socket_rgba)}" '
                           f'{SOCKET_BITS} group="0" class="socket"/>')
+
+    def _block(self, name, along_x, world, u_range, n_range, top) -> None:
+        """The box of a wall piece, from the floor up to ``top``."""
+        (u0, u1), (n0, n1) = u_range, n_range
+        cu, cn, cz = (u0 + u1) / 2, (n0 + n1) / 2, (top - self.depth) / 2
+        hu, hn, hz = (u1 - u0) / 2, (n1 - n0) / 2, (top + self.depth) / 2
+        half = (hu, hn, hz) if along_x else (hn, hu, hz)
+        self.geoms.append(_box(name, world(cu, cn, cz), half, self.spec.socket_rgba, SOCKET_BITS, 0, "socket"))
 
     def _ramped_wall_piece(self, name, along_x, world, u_range, n_range, chamfer, ramped) -> None:
         """A wall piece as ``_wall_piece`` builds it, its top lowered by a tenth of the ramp's length at the ramped
@@ -194,11 +197,7 @@ class _SocketBuilder:
         ramp = self.seam_ramp_m
         drop = SEAM_RAMP_SLOPE * ramp
         cap = max(chamfer, 2 * drop)
-        box_top = -cap
-        cu, cn, cz = (u0 + u1) / 2, (n0 + n1) / 2, (box_top - self.depth) / 2
-        hu, hn, hz = (u1 - u0) / 2, (n1 - n0) / 2, (box_top + self.depth) / 2
-        self.geoms.append(_box(name, world(cu, cn, cz), (hu, hn, hz) if along_x else (hn, hu, hz), s.socket_rgba,
-                               SOCKET_BITS, 0, "socket"))
+        self._block(name, along_x, world, u_range, n_range, -cap)
 
         def section(top: float) -> list[tuple[float, float]]:  # (n, z), the inner edge bevelled by the chamfer
             return [(n0, -cap), (n1, -cap), (n1, top), (n0 + max(chamfer + top, 0.0), top)]
