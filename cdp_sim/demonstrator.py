@@ -42,6 +42,12 @@ class DemonstratorConfig:
     # The fastest the hand slides sideways while aligning, the plug pressed onto the socket face; inf: only the
     # controller's step limit.
     align_speed_m_s: float = float("inf")
+    # The same cap once inserting, where the P-law and the force guidance would otherwise close a residual offset or
+    # yield to the chamfer's push in one step, up to the controller's limit; inf: no cap.
+    insertion_slide_speed_m_s: float = float("inf")
+    # The lateral force the guidance yields to: the mean of the wrench samples over this window before each step,
+    # as a compliance controller filters its F/T; 0: the newest reading, its noise in every label.
+    guidance_force_window_s: float = 0.0
     insertion_speed_m_s: float = 0.01
     mated_margin_m: float = 0.0005  # z_th: insertion is done when z_r < mated height + this
     # The thresholds act on the median Fz of the wrench samples in this window before each step.
@@ -66,8 +72,10 @@ class DemonstratorConfig:
     def __post_init__(self) -> None:
         if self.perturbation_std_m < 0 or self.upright_in_socket_m < 0:
             raise ValueError("demonstrator: perturbation_std_m and upright_in_socket_m must be >= 0")
-        if self.align_speed_m_s <= 0:
-            raise ValueError("demonstrator: align_speed_m_s must be > 0 (inf for no limit)")
+        if self.align_speed_m_s <= 0 or self.insertion_slide_speed_m_s <= 0:
+            raise ValueError("demonstrator: align_speed_m_s and insertion_slide_speed_m_s must be > 0 (inf: no limit)")
+        if self.guidance_force_window_s < 0:
+            raise ValueError("demonstrator: guidance_force_window_s must be >= 0")
 
 
 @dataclass
@@ -124,6 +132,13 @@ class ScriptedDemonstrator:
         recent = times > times[-1] - self.cfg.force_filter_window_s
         return float(np.median(info["wrench_samples"][recent, 2]))
 
+    def _guidance_force(self, obs: dict, info: dict) -> np.ndarray:
+        if self.cfg.guidance_force_window_s <= 0 or "wrench_samples" not in info:
+            return obs["wrench"][:2].astype(float)
+        times = info["sample_times_s"]
+        recent = times > times[-1] - self.cfg.guidance_force_window_s
+        return info["wrench_samples"][recent, :2].astype(float).mean(axis=0)
+
     def act(self, obs: dict, info: dict) -> DemonstratorStep:
         step = self._decide(obs, info)
         # Not once inserting: inside the socket mouth the walls, not the servo, hold the plug laterally,
@@ -147,16 +162,17 @@ class ScriptedDemonstrator:
         if self.phase == "approach":
             action[2] = -c.approach_speed_m_s * self.dt_s
             return DemonstratorStep(action, self.phase)
-        lateral_force = obs["wrench"][:2].astype(float)
+        lateral_force = self._guidance_force(obs, info)
         gain = c.align_gain if self.phase == "alignment" else c.insertion_align_gain
         guidance = np.clip(c.force_guidance_m_per_n * lateral_force, -c.force_guidance_max_m, c.force_guidance_max_m)
         in_socket = 0 < c.upright_in_socket_m <= self._tip_depth_m
         error = self._tip_error_xy if c.align_actual_tip and not in_socket else tcp[:2] - self._aligned_xy
         action[:2] = -gain * error + guidance
+        slide_m = (c.align_speed_m_s if self.phase == "alignment" else c.insertion_slide_speed_m_s) * self.dt_s
+        lateral = np.hypot(*action[:2])
+        if lateral > slide_m:
+            action[:2] *= slide_m / lateral
         if self.phase == "alignment":
-            lateral = np.hypot(*action[:2])
-            if lateral > c.align_speed_m_s * self.dt_s:
-                action[:2] *= c.align_speed_m_s * self.dt_s / lateral
             # Force control on z: put the compliant axis' target where its spring presses press_force_n.
             action[2] = (tcp[2] - c.press_force_n / self.stiffness_z) - target[2]
         elif tcp[2] > self._mated_z + c.mated_margin_m:

@@ -20,7 +20,7 @@ from cdp_sim.config import (
     shipped_profile_names,
 )
 from cdp_sim.connectors import load_connector
-from cdp_sim.demonstrator import ScriptedDemonstrator, make_scripted_driver
+from cdp_sim.demonstrator import DemonstratorConfig, ScriptedDemonstrator, make_scripted_driver
 from cdp_sim.env import InsertionEnv
 from cdp_sim.errors import ConfigError
 from cdp_sim.latch import Latch
@@ -337,6 +337,38 @@ def test_demonstrator_slides_no_faster_than_its_align_speed_so_the_alignment_las
     assert max(np.hypot(*a) for a in capped) <= 0.001 / cfg.controller.policy_rate_hz + 1e-12
     assert max(np.hypot(*a) for a in free) > 0.0003
     assert len(capped) >= 2 * len(free)
+
+
+def test_demonstrator_inserting_on_the_filtered_wrench_at_the_slide_speed_gives_labels_that_do_not_chatter():
+    """Unfiltered, each insertion label yields to one F/T reading's noise (0.3 N x 0.2 mm/N) and the P-law closes
+    what the alignment left in one step: labels jump ~0.1 mm from step to step and up to ~0.5 mm. Averaging the
+    step's wrench samples and capping the slide at 1.5 mm/s keeps them within 0.15 mm and smooth."""
+    cfg = load_sim_config("v2")
+
+    def insertion_labels(option: str) -> tuple[np.ndarray, str]:
+        env = InsertionEnv("te_mini_umnl_6", cfg)
+        obs, info = env.reset(seed=500_001)
+        demonstrator = make_scripted_driver(env, f"v2{option}")
+        demonstrator.reset(obs, info)
+        lateral, done = [], False
+        while not done:
+            step = demonstrator.act(obs, info)
+            if step.phase == "insertion":
+                lateral.append(step.action[:2])
+            obs, _, terminated, truncated, info = env.step(step.action)
+            done = terminated or truncated
+        env.close()
+        return np.array(lateral), info["termination_reason"]
+
+    smooth, reason = insertion_labels(",insertion_slide_speed_m_s=0.0015,guidance_force_window_s=0.1")
+    raw, _ = insertion_labels("")
+    assert reason == "success"
+    assert np.hypot(*smooth.T).max() <= 0.0015 / cfg.controller.policy_rate_hz + 1e-12
+    assert np.hypot(*raw.T).max() > 0.0003
+    chatter = {name: np.abs(np.diff(labels, axis=0)).mean() for name, labels in (("smooth", smooth), ("raw", raw))}
+    assert chatter["raw"] > 0.00005 and chatter["smooth"] < chatter["raw"] / 3
+    with pytest.raises(ValueError, match="guidance_force_window_s"):
+        DemonstratorConfig(guidance_force_window_s=-0.1)
 
 
 def test_a_plug_slid_slowly_over_a_key_slot_seam_is_not_caught_there():
