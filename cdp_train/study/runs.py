@@ -1,5 +1,6 @@
-"""The study's evaluation runs read back: each episode's metrics and Fz trace and, for a failed one, where
-and how far into the socket its plug stopped; each evaluation's success pooled over its training seeds."""
+"""The study's evaluation runs read back: each episode's metrics and Fz trace, its way down to the socket and,
+for a failed one, where and how far into the socket its plug stopped; each evaluation's success pooled over its
+training seeds."""
 
 from __future__ import annotations
 
@@ -21,6 +22,10 @@ from cdp_sim.connectors import load_connector
 from cdp_sim.errors import ConfigError
 from cdp_train.study.intervals import success_interval
 from cdp_train.study.protocol import for_training_seed
+
+# First touch: a 50 ms mean of Fz above 0.3 N, ~4 x that mean's noise (the F/T's 0.3 N, low-passed at 100 Hz).
+TOUCH_MEAN_WINDOW_S = 0.05
+TOUCH_FORCE_N = 0.3
 
 
 @dataclass(frozen=True)
@@ -51,21 +56,29 @@ class EvaluationRuns:
         # Per connector, each episode's deepest plug-socket contact overall and into the side walls, in m (the
         # simulator records them in every episode's metadata; a robot's episodes have neither).
         self.penetrations: dict[str, dict[str, list[tuple[float, float]]]] = {}
+        # Each episode's way down (the simulator's, which record the socket's offset): ApproachPath, None where the
+        # plug never touched.
+        self.approaches: dict[str, list[ApproachPath | None]] = {}
         self.runs: dict[str, dict[int, str]] = {}  # evaluation -> training seed -> run (protocol.for_training_seed)
 
     def load(self, evaluation: str, training_seed: int, run_dir: Path) -> None:
         run = for_training_seed(evaluation, training_seed)
         records, failures, shifts, penetrations = [], defaultdict(list), {True: [], False: []}, defaultdict(list)
-        for record, failure, depth, shift, penetration in self.pool.map(
-                functools.partial(_read_run_episode, label=run), sorted(run_dir.glob("*.mcap")), chunksize=8):
+        approaches = []
+        for facts in self.pool.map(functools.partial(_read_run_episode, label=run), sorted(run_dir.glob("*.mcap")),
+                                   chunksize=8):
+            record = facts.record
             records.append(record)
-            if penetration is not None:
-                penetrations[record.metrics.connector].append(penetration)
-            if failure is not None:
-                failures[failure].append(depth)
-            if shift is not None:
-                shifts[bool(record.metrics.success)].append(shift)
+            if facts.penetration is not None:
+                penetrations[record.metrics.connector].append(facts.penetration)
+            if facts.failure is not None:
+                failures[facts.failure].append(facts.depth)
+            if facts.shift is not None:
+                shifts[bool(record.metrics.success)].append(facts.shift)
+            if facts.socket_known:
+                approaches.append(facts.approach)
         self.records[run] = records
+        self.approaches[run] = approaches
         self.failures[run] = dict(failures)
         self.in_hand_shifts[run] = shifts
         self.penetrations[run] = dict(penetrations)
@@ -125,18 +138,61 @@ def success_rate(g: GroupMetrics) -> float | None:
     return None if math.isnan(g.success_rate) else round(g.success_rate, 4)
 
 
-def _read_run_episode(path: Path, label: str) -> tuple[EpisodeRecord, tuple[str, str, str] | None, float | None,
-                                                     float | None, tuple[float, float] | None]:
-    """An episode's metrics and Fz trace, how far its plug moved in the hand, its deepest contacts (overall, into
-    the walls) and, if it failed, (connector, termination, last phase) and how deep the plug ended."""
+@dataclass(frozen=True)
+class ApproachPath:
+    """How the hand came down onto the socket, in mm: its lateral distance from the socket's axis at the start and
+    at first contact, and how far it moved sideways in between. The axis is the socket's offset; the grasp's own
+    offset (a few tenths of a mm) is left out."""
+
+    start_mm: float
+    contact_mm: float
+    travel_mm: float
+
+
+@dataclass(frozen=True)
+class _EpisodeFacts:
+    record: EpisodeRecord
+    failure: tuple[str, str, str] | None  # (connector, termination, last phase) of a failed episode
+    depth: float | None  # how deep a failed episode's plug ended
+    shift: float | None  # how far the plug moved in the hand
+    penetration: tuple[float, float] | None  # deepest contacts: overall, into the walls
+    socket_known: bool  # the episode records the socket's offset (the simulator's do)
+    approach: ApproachPath | None
+
+
+def _read_run_episode(path: Path, label: str) -> _EpisodeFacts:
+    """An episode's metrics and Fz trace, how far its plug moved in the hand, its deepest contacts, its way down
+    and, if it failed, (connector, termination, last phase) and how deep the plug ended."""
     episode, record = load_episode(path, label, Sidecar())
-    m, shift, meta = record.metrics, in_hand_shift_mm(episode), episode.metadata
+    m, meta = record.metrics, episode.metadata
     penetration = ((float(meta["max_penetration_m"]), float(meta["max_wall_penetration_m"]))
                    if "max_wall_penetration_m" in meta else None)
-    if m.success:
-        return record, None, None, shift, penetration
-    return (record, (m.connector, m.termination_reason, _last_phase(episode)), final_depth_mm(episode), shift,
-            penetration)
+    failed = not m.success
+    return _EpisodeFacts(record, (m.connector, m.termination_reason, _last_phase(episode)) if failed else None,
+                         final_depth_mm(episode) if failed else None, in_hand_shift_mm(episode), penetration,
+                         "socket_offset_m" in meta.get("randomization", {}), approach_path(episode))
+
+
+def approach_path(episode) -> ApproachPath | None:
+    """The hand's way down to first touch: the first wrench sample where Fz, averaged over the 50 ms before it,
+    exceeds TOUCH_FORCE_N. The phase labels' contact (a step's median over the demonstrator's threshold) comes
+    up to a few steps later, the hand already sliding. None without a touch or without the socket's offset (a
+    robot's episode)."""
+    offset = episode.metadata.get("randomization", {}).get("socket_offset_m")
+    if offset is None or "wrench" not in episode.series or "tcp_pose" not in episode.series:
+        return None
+    wrench, tcp = episode.series["wrench"], episode.series["tcp_pose"]
+    if len(wrench.stamps_ns) < 2:
+        return None
+    per_sample_ns = float(np.median(np.diff(wrench.stamps_ns)))
+    n = max(1, round(TOUCH_MEAN_WINDOW_S * 1e9 / per_sample_ns))
+    above = np.flatnonzero(np.convolve(wrench.values[:, 2], np.ones(n) / n, mode="valid") > TOUCH_FORCE_N)
+    if above.size == 0:
+        return None
+    contact = min(int(np.searchsorted(tcp.stamps_ns, wrench.stamps_ns[above[0] + n - 1])), len(tcp.values) - 1)
+    hand, socket = tcp.values[:, :2], np.asarray(offset[:2], dtype=float)
+    return ApproachPath(*(1000.0 * float(np.linalg.norm(v)) for v in
+                          (hand[0] - socket, hand[contact] - socket, hand[contact] - hand[0])))
 
 
 def in_hand_shift_mm(episode) -> float | None:

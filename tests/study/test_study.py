@@ -9,9 +9,10 @@ from nbclient import NotebookClient
 from safetensors.torch import load_file
 
 from cdp_data.mcap_reader import read_episode
+from cdp_sim.config import load_sim_config
 from cdp_train.study.config import load_study
 from cdp_train.study.protocol import IN_DOMAIN, STAGES
-from cdp_train.study.runs import final_depth_mm
+from cdp_train.study.runs import approach_path, final_depth_mm
 from cdp_train.study.stages import Study
 from tests.train.test_training import TINY
 
@@ -206,12 +207,26 @@ def test_a_study_of_one_connector_and_some_stages_writes_the_tables_of_what_it_r
     assert set(summary["replanning"]["vision"]) == {"8", "1"}
     assert "zero_shot" not in summary and "finetune" not in summary
     assert sorted(p.name for p in (tmp_path / "results").glob("*.csv")) == [
-        "failures.csv", "in_hand_shift.csv", "penetration.csv", "replanning.csv", "table1_ablation.csv",
-        "table2_overall.csv"]
+        "approach.csv", "failures.csv", "in_hand_shift.csv", "penetration.csv", "replanning.csv",
+        "table1_ablation.csv", "table2_overall.csv"]
     shifts = (tmp_path / "results" / "in_hand_shift.csv").read_text().splitlines()
     assert shifts[1].startswith("eval/vision,") and len(shifts) == 1 + 6  # three policies, evaluated and re-planned
+    approach = (tmp_path / "results" / "approach.csv").read_text().splitlines()
+    assert approach[0].startswith("run,episodes,touched the socket,") and len(approach) == 1 + 6
+    assert all(row.split(",")[1] == "1" for row in approach[1:])
     penetration = (tmp_path / "results" / "penetration.csv").read_text().splitlines()
     assert penetration[1].startswith("eval/vision,te_mini_umnl_6,1,") and penetration[1].endswith(",10,0")
+
+
+def test_the_way_down_of_a_scripted_demo_is_straight_down_onto_the_socket_face(tmp_path):
+    from cdp_data.collect import Job, record_episode
+
+    row = record_episode(Job("te_mini_umnl_6", 500_000, "scripted:v2"), tmp_path, load_sim_config("v2"))
+    demo = read_episode(tmp_path / row["file"])
+    path = approach_path(demo)
+    assert path.start_mm > 0.5 and path.travel_mm < 0.1 and abs(path.contact_mm - path.start_mm) < 0.1
+    del demo.metadata["randomization"]["socket_offset_m"]
+    assert approach_path(demo) is None  # a robot's episode: no socket offset recorded
 
 
 def test_a_study_stage_records_under_the_run_lock_and_counts_only_the_episodes_it_planned(tmp_path):
