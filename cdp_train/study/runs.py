@@ -141,7 +141,7 @@ def success_rate(g: GroupMetrics) -> float | None:
 @dataclass(frozen=True)
 class ApproachPath:
     """How the hand came down onto the socket, in mm: its lateral distance from the socket's axis at the start and
-    at first contact, and how far it moved sideways in between. The axis is the socket's offset; the grasp's own
+    at first touch, and how far it moved sideways in between. The axis is the socket's offset; the grasp's own
     offset (a few tenths of a mm) is left out."""
 
     start_mm: float
