@@ -33,6 +33,10 @@ class PhysicsConfig:
     # Where a socket wall meets its key slot's piece, both pieces' tops ramp down over this length (1:10), so a plug
     # sliding along the face is not caught at the seam (cdp_sim/scene.py). 0: flush pieces (v1).
     seam_ramp_m: float = 0.0
+    # Continue the mouth's 45° entry chamfer round each key slot's entry: a wall's end at its key slot drops to the
+    # chamfer's depth over the chamfer's width, as on a moulded housing. false: the end is a vertical face, on which a
+    # housing corner riding down the mouth's chamfer into the slot's opening catches as the plug slides along (v1).
+    key_slot_lead_in: bool = False
     # The grasp is two 2 mm gels (shear modulus ~0.1 MPa) over ~1 cm² of contact each, so in hand it is
     # compliant. Shear along the pad surface (x and z): G·A/t for both pads, ~1e4 N/m; inf holds the plug
     # rigidly there. Twist about the pad normal: G·J/t estimates ~0.1 N·m/rad; at 0.5 the scripted

@@ -99,9 +99,10 @@ def _wall_intervals(lo: float, hi: float, gaps: list[tuple[float, float]]) -> li
 class _SocketBuilder:
     """Walls with key slots and a 45° entry chamfer, a floor, a base and (visual) pins."""
 
-    def __init__(self, spec: ConnectorSpec, seam_ramp_m: float = 0.0):
+    def __init__(self, spec: ConnectorSpec, seam_ramp_m: float = 0.0, key_slot_lead_in: bool = False):
         self.spec = spec
         self.seam_ramp_m = seam_ramp_m
+        self.key_slot_lead_in = key_slot_lead_in
         self.meshes: list[str] = []
         self.geoms: list[str] = []
         self.c = spec.clearance_mm * MM
@@ -157,21 +158,22 @@ class _SocketBuilder:
                     at_key_slot=(False, False)) -> None:
         """A wall block spanning u in u_range and n in [n0, n1], from the floor to the mouth, whose
         inner top edge is bevelled by ``chamfer`` (as a convex prism on top of a box). Ends that meet a key
-        slot's piece get a shallow ramp down (``seam_ramp_m`` long), where the pieces are one moulding."""
+        slot's piece get a shallow ramp down (``seam_ramp_m`` long), where the pieces are one moulding, or, on a
+        chamfered wall with ``key_slot_lead_in``, the chamfer's lead-in."""
         u0, u1 = u_range
         s = self.spec
 
         def world(u, n, z):
             return (u, sign * n, z) if along_x else (sign * n, u, z)
 
-        ramp = self.seam_ramp_m
-        ramped = tuple(end and ramp > 0 for end in at_key_slot)
-        if any(ramped):
-            self._ramped_wall_piece(name, along_x, world, u_range, (n0, n1),
-                                    chamfer if inner_face_chamfered else 0.0, ramped)
+        chamfer = chamfer if inner_face_chamfered else 0.0
+        seam = self.seam_ramp_m if any(at_key_slot) else 0.0
+        lead_in = self.key_slot_lead_in and chamfer > 0 and any(at_key_slot)
+        if seam > 0 or lead_in:
+            self._sloped_wall_piece(name, along_x, world, u_range, (n0, n1), chamfer, at_key_slot, seam, lead_in)
             return
-        self._block(name, along_x, world, u_range, (n0, n1), -chamfer if inner_face_chamfered else 0.0)
-        if not (inner_face_chamfered and chamfer > 0):
+        self._block(name, along_x, world, u_range, (n0, n1), -chamfer)
+        if chamfer <= 0:
             return
         # Trapezoid cross-section (n, z): inner edge bevelled from (n0, -ch) up to (n0 + ch, 0).
         section = [(n0, -chamfer), (n1, -chamfer), (n1, 0.0), (n0 + chamfer, 0.0)]
@@ -188,28 +190,48 @@ class _SocketBuilder:
         half = (hu, hn, hz) if along_x else (hn, hu, hz)
         self.geoms.append(_box(name, world(cu, cn, cz), half, self.spec.socket_rgba, SOCKET_BITS, 0, "socket"))
 
-    def _ramped_wall_piece(self, name, along_x, world, u_range, n_range, chamfer, ramped) -> None:
-        """A wall piece as ``_wall_piece`` builds it, its top lowered by a tenth of the ramp's length at the ramped
-        ends. Two pieces meeting flush at the face leave the face of the next one exposed to a plug sliding
-        across the seam by its contact depth (MuJoCo's soft contacts let it sink ~0.3 µm): it catches there, a
-        snag a one-piece moulding does not have."""
-        (u0, u1), (n0, n1), s = u_range, n_range, self.spec
-        ramp = self.seam_ramp_m
-        drop = SEAM_RAMP_SLOPE * ramp
-        cap = max(chamfer, 2 * drop)
+    def _sloped_wall_piece(self, name, along_x, world, u_range, n_range, chamfer, at_key_slot, seam, lead_in) -> None:
+        """A wall piece as ``_wall_piece`` builds it whose top slopes down at its key-slot ends. A seam's ramp: two
+        pieces meeting flush at the face leave the face of the next one exposed to a plug sliding across the seam by
+        its contact depth (MuJoCo's soft contacts let it sink ~0.3 µm), a snag a one-piece moulding does not have. A
+        lead-in: only the chamfer's strip, the part of the wall's end the slot's opening exposes, drops to the
+        chamfer's depth; the rest keeps the seam's ramp, flush with the slot's piece."""
+        n0, n1 = n_range
+        seam_drop = SEAM_RAMP_SLOPE * seam
+        seam_stations = _top_stations(u_range, at_key_slot, seam, seam_drop)
+        if not lead_in:
+            cap = max(chamfer, 2 * seam_drop)
+            self._block(name, along_x, world, u_range, n_range, -cap)
+            self._top_prism(f"{name}_top", world, (n0, n1), chamfer, cap, seam_stations)
+            return
+        cap = 2 * chamfer
         self._block(name, along_x, world, u_range, n_range, -cap)
+        self._top_prism(f"{name}_top", world, (n0 + chamfer, n1), 0.0, cap, seam_stations)
+        self._top_prism(f"{name}_lead_in", world, (n0, n0 + chamfer), chamfer, cap,
+                        _top_stations(u_range, at_key_slot, chamfer, chamfer))
 
-        def section(top: float) -> list[tuple[float, float]]:  # (n, z), the inner edge bevelled by the chamfer
-            return [(n0, -cap), (n1, -cap), (n1, top), (n0 + max(chamfer + top, 0.0), top)]
+    def _top_prism(self, name, world, n_range, bevel, cap, stations) -> None:
+        """A wall's top from ``-cap`` up to each station's (u, top), its inner edge bevelled by ``bevel``."""
+        n0, n1 = n_range
 
-        stations = [(u0, -drop if ramped[0] else 0.0)]
-        stations += [(u0 + ramp, 0.0)] if ramped[0] else []
-        stations += [(u1 - ramp, 0.0)] if ramped[1] else []
-        stations += [(u1, -drop if ramped[1] else 0.0)]
+        def section(top: float) -> list[tuple[float, float]]:  # (n, z)
+            points = [(n0, -cap), (n1, -cap), (n1, top), (n0 + max(bevel + top, 0.0), top), (n0, min(top, -bevel))]
+            return list(dict.fromkeys(points))
+
         verts = [world(u, n, z) for u, top in stations for n, z in section(top)]
-        self.meshes.append(f'<mesh name="{name}_top" vertex="{_f(*np.ravel(verts))}"/>')
-        self.geoms.append(f'<geom name="{name}_top" type="mesh" mesh="{name}_top" rgba="{_f(*s.socket_rgba)}" '
+        self.meshes.append(f'<mesh name="{name}" vertex="{_f(*np.ravel(verts))}"/>')
+        self.geoms.append(f'<geom name="{name}" type="mesh" mesh="{name}" rgba="{_f(*self.spec.socket_rgba)}" '
                           f'{SOCKET_BITS} group="0" class="socket"/>')
+
+
+def _top_stations(u_range, sloped_ends, length, drop) -> list[tuple[float, float]]:
+    """(u, top) along a wall piece: flush at 0, down by ``drop`` over the last ``length`` at the sloped ends."""
+    u0, u1 = u_range
+    sloped = [end and length > 0 for end in sloped_ends]
+    stations = [(u0, -drop if sloped[0] else 0.0)]
+    stations += [(u0 + length, 0.0)] if sloped[0] else []
+    stations += [(u1 - length, 0.0)] if sloped[1] else []
+    return stations + [(u1, -drop if sloped[1] else 0.0)]
 
 
 def _plug_geoms(spec: ConnectorSpec) -> list[str]:
@@ -347,7 +369,7 @@ def build_scene_xml(spec: ConnectorSpec, cfg: SimConfig) -> str:
     """The MJCF text of the insertion scene for ``spec``."""
     p, ctl = cfg.physics, cfg.controller
     layout = scene_layout(spec, cfg)
-    meshes, socket_geoms = _SocketBuilder(spec, p.seam_ramp_m).build()
+    meshes, socket_geoms = _SocketBuilder(spec, p.seam_ramp_m, p.key_slot_lead_in).build()
     mass = ctl.carriage_mass_kg + GRIPPER_MASS_KG + PLUG_MASS_KG
 
     def servo(joint: str, kp: float) -> str:

@@ -341,8 +341,9 @@ def test_demonstrator_slides_no_faster_than_its_align_speed_so_the_alignment_las
 
 def test_demonstrator_inserting_on_the_filtered_wrench_at_the_slide_speed_gives_labels_that_do_not_chatter():
     """Unfiltered, each insertion label yields to one F/T reading's noise (0.3 N x 0.2 mm/N) and the P-law closes
-    what the alignment left in one step: labels jump ~0.1 mm from step to step and up to ~0.5 mm. Averaging the
-    step's wrench samples and capping the slide at 1.5 mm/s keeps them within 0.15 mm and smooth."""
+    what the alignment left in one step: labels jump ~0.1 mm from step to step and up to ~0.5 mm. v2's demonstrator
+    averages the step's wrench samples, yields less (0.1 mm/N) and caps the slide at 1.5 mm/s: within 0.15 mm and
+    smooth."""
     cfg = load_sim_config("v2")
 
     def insertion_labels(option: str) -> tuple[np.ndarray, str]:
@@ -360,8 +361,8 @@ def test_demonstrator_inserting_on_the_filtered_wrench_at_the_slide_speed_gives_
         env.close()
         return np.array(lateral), info["termination_reason"]
 
-    smooth, reason = insertion_labels(",insertion_slide_speed_m_s=0.0015,guidance_force_window_s=0.1")
-    raw, _ = insertion_labels("")
+    smooth, reason = insertion_labels("")
+    raw, _ = insertion_labels(",insertion_slide_speed_m_s=Infinity,guidance_force_window_s=0,force_guidance_m_per_n=0.0002")
     assert reason == "success"
     assert np.hypot(*smooth.T).max() <= 0.0015 / cfg.controller.policy_rate_hz + 1e-12
     assert np.hypot(*raw.T).max() > 0.0003
@@ -369,6 +370,33 @@ def test_demonstrator_inserting_on_the_filtered_wrench_at_the_slide_speed_gives_
     assert chatter["raw"] > 0.00005 and chatter["smooth"] < chatter["raw"] / 3
     with pytest.raises(ValueError, match="guidance_force_window_s"):
         DemonstratorConfig(guidance_force_window_s=-0.1)
+
+
+def test_a_housing_corner_in_a_key_slots_opening_rides_out_on_the_lead_in():
+    """Molex, socket 2.8 mm off (development seed 500 004): sliding in on the face, the housing's corner rides down
+    the mouth's chamfer into the -y wall's key-slot opening and meets the wall's end there. A vertical end holds
+    it: the hand slides on, the plug shifts ~1.7 mm in hand and wedges. The lead-in lifts it out; the gels bring
+    the plug back and it latches."""
+    v2 = load_sim_config("v2")
+
+    def episode(cfg) -> tuple[float, str]:
+        env = InsertionEnv("molex_6", cfg)
+        obs, info = env.reset(seed=500_004)
+        grasped = np.array(info["privileged"]["plug_in_gripper_m"][:2])
+        demonstrator = make_scripted_driver(env, "v2")
+        demonstrator.reset(obs, info)
+        done = False
+        while not done:
+            obs, _, terminated, truncated, info = env.step(demonstrator.act(obs, info).action)
+            done = terminated or truncated
+        env.close()
+        shift = np.hypot(*(np.array(info["privileged"]["plug_in_gripper_m"][:2]) - grasped))
+        return float(shift), info["termination_reason"]
+
+    vertical_shift, vertical_reason = episode(replace(v2, physics=replace(v2.physics, key_slot_lead_in=False)))
+    lead_in_shift, lead_in_reason = episode(v2)
+    assert vertical_shift > 0.001 and vertical_reason != "success"
+    assert lead_in_shift < 0.0002 and lead_in_reason == "success"
 
 
 def test_a_plug_slid_slowly_over_a_key_slot_seam_is_not_caught_there():
@@ -395,7 +423,8 @@ def test_a_plug_slid_slowly_over_a_key_slot_seam_is_not_caught_there():
         env.close()
         return tilt_deg, info.get("termination_reason")
 
-    flush_tilt, _ = slide(replace(v2, physics=replace(v2.physics, seam_ramp_m=0.0)), whole_episode=False)
+    flush = replace(v2, physics=replace(v2.physics, seam_ramp_m=0.0, key_slot_lead_in=False))
+    flush_tilt, _ = slide(flush, whole_episode=False)
     ramped_tilt, reason = slide(v2, whole_episode=True)
     assert v2.physics.seam_ramp_m > 0
     assert flush_tilt > 2.5
