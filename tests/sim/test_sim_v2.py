@@ -362,7 +362,8 @@ def test_demonstrator_inserting_on_the_filtered_wrench_at_the_slide_speed_gives_
         return np.array(lateral), info["termination_reason"]
 
     smooth, reason = insertion_labels("")
-    raw, _ = insertion_labels(",insertion_slide_speed_m_s=Infinity,guidance_force_window_s=0,force_guidance_m_per_n=0.0002")
+    raw, _ = insertion_labels(",insertion_slide_speed_m_s=Infinity,guidance_force_window_s=0,"
+                              "force_guidance_m_per_n=0.0002")
     assert reason == "success"
     assert np.hypot(*smooth.T).max() <= 0.0015 / cfg.controller.policy_rate_hz + 1e-12
     assert np.hypot(*raw.T).max() > 0.0003
