@@ -9,7 +9,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable, Iterable, Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import torch
@@ -464,6 +464,12 @@ class DiffusionPolicy(nn.Module):
         self.noise_scheduler = make_noise_scheduler(config)
         self.sampler = make_sampler(config)
         self._inference = _InferenceSetup()
+
+    def sample_with(self, inference_steps: int) -> None:
+        """Sample with `inference_steps` DDIM steps from now on; the config says so, so the rollouts recorded with
+        it carry the change (PolicyConfigError outside 1..num_train_timesteps)."""
+        self.config = replace(self.config, num_inference_steps=inference_steps)
+        self.sampler = make_sampler(self.config)
 
     def _normalized_inputs(self, batch: Batch) -> dict[str, Tensor]:
         """The batch with wrench and state normalised; other keys as they are."""

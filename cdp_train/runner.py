@@ -39,7 +39,7 @@ from cdp_train.checkpoint import (
     load_policy,
     weights_digest,
 )
-from cdp_train.configuration import WRENCH_DIM, PolicyConfig
+from cdp_train.configuration import WRENCH_DIM, PolicyConfig, PolicyConfigError
 from cdp_train.modeling import DiffusionPolicy
 
 WRIST_RGB, WRENCH, TCP_POS, TARGET_POS = "wrist_rgb", "wrench", "tcp_pos", "target_pos"
@@ -282,22 +282,25 @@ class PolicyDriver:
 def make_policy_driver(env, argument: str | None) -> PolicyDriver:
     """Factory registered as ``policy``: ``--driver policy:RUN_OR_CHECKPOINT_DIR``, with options after a ``?``,
     joined by ``&``: ``zero=force`` (or ``zero=force,tactile``) runs it with those inputs zeroed,
-    ``action_steps=N`` executes N steps of each chunk instead of the config's."""
+    ``action_steps=N`` executes N steps of each chunk instead of the config's, ``inference_steps=N`` samples
+    each chunk with N DDIM steps instead of the config's (a probe: the recorded config says so)."""
     spec = DriverSpec.of("policy", argument)
     if not spec.argument:
         raise ValueError("give the checkpoint directory: policy:CHECKPOINT_DIR")
-    zeroed, action_steps = frozenset(), None
+    zeroed, action_steps, inference_steps = frozenset(), None, None
     for key, value in spec.options:
         inputs = frozenset(v for v in value.split(",") if v)
         if key == "zero" and inputs <= {"force", "tactile"}:
             zeroed = inputs
         elif key == "action_steps" and value.isdigit():
             action_steps = int(value)
+        elif key == "inference_steps" and value.isdigit():
+            inference_steps = int(value)
         else:
-            raise ValueError(f"unknown option '{key}={value}' (use zero=force, zero=tactile, zero=force,tactile "
-                             f"or action_steps=N)")
+            raise ValueError(f"unknown option '{key}={value}' (use zero=force, zero=tactile, zero=force,tactile, "
+                             f"action_steps=N or inference_steps=N)")
     path = Path(spec.argument)
-    policy, weights = _loaded_policy(input_path(spec.argument))
+    policy, weights = _loaded_policy(input_path(spec.argument), inference_steps)
     return PolicyDriver(PolicyRunner(policy, checkpoint=str(path), zeroed=zeroed, action_steps=action_steps,
                                      weights=weights))
 
@@ -317,17 +320,25 @@ def checkpoint_inputs(path: Path) -> list[Path]:
 make_policy_driver.inputs = checkpoint_inputs
 
 
-def _loaded_policy(path: Path) -> tuple[DiffusionPolicy, str]:
-    """The policy of a run or checkpoint directory and its weights' digest, loaded again only when its files
-    change: a worker records many episodes with one policy, and a study retrains one under the same path."""
+def _loaded_policy(path: Path, inference_steps: int | None = None) -> tuple[DiffusionPolicy, str]:
+    """The policy of a run or checkpoint directory (sampling with `inference_steps` DDIM steps where given) and
+    its weights' digest, loaded again only when its files change: a worker records many episodes with one policy,
+    and a study retrains one under the same path."""
     directory = _checkpoint_directory(path)
     version = tuple(_file_version(directory / name) for name in (CONFIG_FILE, STATS_FILE, MODEL_FILE, EMA_FILE))
-    loaded = _LOADED.get(str(path))
+    key = (str(path), inference_steps)
+    loaded = _LOADED.get(key)
     if loaded is None or loaded[0] != version:
         try:
-            loaded = _LOADED[str(path)] = (version, load_policy(directory), weights_digest(directory))
+            policy = load_policy(directory)
         except CheckpointError as err:
             raise ValueError(str(err)) from None
+        if inference_steps is not None:
+            try:
+                policy.sample_with(inference_steps)
+            except PolicyConfigError as err:
+                raise ValueError(f"inference_steps={inference_steps}: {err}") from None
+        loaded = _LOADED[key] = (version, policy, weights_digest(directory))
     return loaded[1], loaded[2]
 
 
@@ -339,7 +350,7 @@ def _file_version(path: Path) -> tuple[int, int, int] | None:
     return stat.st_ino, stat.st_size, stat.st_mtime_ns
 
 
-_LOADED: dict[str, tuple[tuple, DiffusionPolicy, str]] = {}
+_LOADED: dict[tuple[str, int | None], tuple[tuple, DiffusionPolicy, str]] = {}
 
 
 class DaggerDriver:

@@ -86,7 +86,7 @@ def test_the_tactile_fingers_are_the_sensors_and_a_policy_reads_those_of_its_con
 
 
 @pytest.mark.parametrize("text", ["scripted", "scripted:perturbation_std_m=0.0003,align_actual_tip=true",
-                                  "policy:runs/p/best_checkpoint?zero=force,tactile&action_steps=3",
+                                  "policy:runs/p/best_checkpoint?zero=force,tactile&action_steps=3&inference_steps=20",
                                   "dagger:runs/p?expert=align_actual_tip=true&expert=upright_in_socket_m=0.0016"])
 def test_a_driver_spec_parses_into_its_parts_and_formats_back_unchanged(text):
     assert str(DriverSpec.parse(text)) == text
@@ -116,5 +116,5 @@ def test_an_unknown_policy_option_is_one_line_naming_it(tmp_path):
     result = CliRunner().invoke(collect_main, ["--driver", f"policy:{tmp_path}?steps=2", "--episodes", "1",
                                                "--out", str(tmp_path / "run")])
     assert result.exit_code == 2
-    assert result.stderr == (f"cdp-collect: error: driver 'policy:{tmp_path}?steps=2': unknown option 'steps=2' "
-                             "(use zero=force, zero=tactile, zero=force,tactile or action_steps=N)\n")
+    assert result.stderr == (f"cdp-collect: error: driver 'policy:{tmp_path}?steps=2': unknown option 'steps=2' (use "
+                             "zero=force, zero=tactile, zero=force,tactile, action_steps=N or inference_steps=N)\n")

@@ -29,7 +29,7 @@ from cdp_sim.rollout import run_episode
 from cdp_train.checkpoint import CheckpointError
 from cdp_train.configuration import PolicyConfig
 from cdp_train.modeling import DiffusionPolicy
-from cdp_train.runner import ObservationError, PolicyDriver, PolicyRunner
+from cdp_train.runner import ObservationError, PolicyDriver, PolicyRunner, make_policy_driver
 from cdp_train.train import TrainConfig, train
 
 ROOT = Path(__file__).parents[2]
@@ -306,3 +306,13 @@ def test_a_policy_rollout_on_ray_ships_the_checkpoint_and_a_tasks_batch_writes_t
     model = hashlib.sha256((checkpoint / "model.safetensors").read_bytes()).digest()
     copies = Path(tempfile.gettempdir(), INPUTS_DIR).glob("*/checkpoint/model.safetensors")
     assert any(hashlib.sha256(copy.read_bytes()).digest() == model for copy in copies)
+
+
+def test_a_policy_driver_samples_with_the_inference_steps_it_is_given_and_records_them(trained_run):
+    paper, probe = (make_policy_driver(None, f"{trained_run}{option}") for option in ("", "?inference_steps=20"))
+    assert (len(paper.runner.policy.sampler.timesteps), len(probe.runner.policy.sampler.timesteps)) == (2, 20)
+    assert probe.runner.config.num_inference_steps == 20 and paper.runner.config.num_inference_steps == 2
+    assert paper.describe()["config_hash"] != probe.describe()["config_hash"]
+    too_many = "^inference_steps=101: num_inference_steps must be in 1..num_train_timesteps$"
+    with pytest.raises(ValueError, match=too_many):
+        make_policy_driver(None, f"{trained_run}?inference_steps=101")
