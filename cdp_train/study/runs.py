@@ -218,13 +218,20 @@ def _mating_depth_mm(connector: str) -> float:
 
 
 def final_depth_mm(episode) -> float | None:
-    """How far the plug had entered the socket when the episode ended, from the recorded mated height
-    (sim logs; approximate by the plug's tilt): ~0 on the socket face, the mating depth when mated."""
+    """How far the plug's tip had entered the socket when the episode ended, in mm: ~0 on the socket face, the
+    mating depth when mated. Sim logs record the tip in the gripper (``plug_in_hand``): the tip's height below
+    the face (at z = 0), however the plug slid up the fingers or tilted; otherwise the TCP's height above the
+    recorded mated height, which counts a plug pushed up the fingers as inserted."""
+    if "tcp_pose" not in episode.series:
+        return None
+    tcp_z = float(episode.series["tcp_pose"].values[-1, 2])
+    if "plug_in_hand" in episode.series:
+        return -(tcp_z + float(episode.series["plug_in_hand"].values[-1, 2])) * 1000.0
     mated = episode.metadata.get("mated_tcp_z_m")
-    if mated is None or "tcp_pose" not in episode.series:
+    if mated is None:
         return None
     try:
         mating_depth_mm = _mating_depth_mm(episode.metadata["connector"])
     except (ConfigError, KeyError):
         return None
-    return mating_depth_mm - (float(episode.series["tcp_pose"].values[-1, 2]) - float(mated)) * 1000.0
+    return mating_depth_mm - (tcp_z - float(mated)) * 1000.0

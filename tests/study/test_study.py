@@ -3,12 +3,13 @@ import json
 from pathlib import Path
 
 import nbformat
+import numpy as np
 import pytest
 import torch
 from nbclient import NotebookClient
 from safetensors.torch import load_file
 
-from cdp_data.mcap_reader import read_episode
+from cdp_data.mcap_reader import Episode, Series, read_episode
 from cdp_sim.config import load_sim_config
 from cdp_train.study.config import load_study
 from cdp_train.study.protocol import IN_DOMAIN, STAGES
@@ -241,3 +242,16 @@ def test_a_study_stage_records_under_the_run_lock_and_counts_only_the_episodes_i
     assert not (out / "te_mini_umnl_6_s000000.mcap").exists()
     counted = study._collect(out, ("te_mini_umnl_6",), 1, 0, "scripted")
     assert counted["episodes"] == 1 and (out / "te_mini_umnl_6_s000000.mcap").is_file()
+
+
+def test_a_plug_pushed_up_the_fingers_on_the_socket_face_is_not_counted_as_inserted():
+    """The TCP 6 mm lower than at the start, the plug 6 mm up the fingers, its tip on the face: depth 0 from the
+    tip; from the TCP's height above the mated height alone it would be 6 mm in (TE 4-pos mates 7 mm deep)."""
+    stamps = np.array([0, 100_000_000])
+    tcp = Series(stamps, np.array([[0.0, 0.0, 0.020], [0.0, 0.0, 0.008]]))
+    tip_in_hand = Series(stamps, np.array([[0.0, 0.0, -0.014], [0.0, 0.0, -0.008]]))
+    metadata = {"connector": "te_mini_umnl_4", "mated_tcp_z_m": 0.007}
+    pushed_up = Episode(Path("pushed_up.mcap"), metadata, series={"tcp_pose": tcp, "plug_in_hand": tip_in_hand})
+    assert abs(final_depth_mm(pushed_up)) < 1e-9
+    robot = Episode(Path("robot.mcap"), metadata, series={"tcp_pose": tcp})
+    assert abs(final_depth_mm(robot) - 6.0) < 1e-9
