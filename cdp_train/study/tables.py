@@ -203,8 +203,8 @@ def _failure_table(runs: EvaluationRuns) -> Table:
     return Table("Failed episodes: termination reason, the last phase reached, and where the plug stopped",
                  ["run", "connector", "termination", "last phase", "episodes",
                   f"stopped in the socket (> {IN_SOCKET_MM:g} mm)", "median depth [mm]"], rows,
-                 "Depth: how far the plug had entered the socket at the end, from the TCP height; "
-                 "~0 on the socket face.")
+                 "Depth: how far the plug's tip had entered the socket at the end (the simulator's tip in the "
+                 "gripper; a robot's episode: the TCP height); ~0 on the socket face.")
 
 
 def _in_hand_shift_table(runs: EvaluationRuns) -> Table:
