@@ -430,3 +430,30 @@ def test_a_plug_slid_slowly_over_a_key_slot_seam_is_not_caught_there():
     assert v2.physics.seam_ramp_m > 0
     assert flush_tilt > 2.5
     assert ramped_tilt < 1.5 and reason == "success"
+
+
+def test_the_release_threshold_holds_on_the_filtered_fz_of_a_light_touch_on_the_face():
+    """Pressed onto the socket's face with a touch just over the contact threshold (0.8 N), the F/T's 0.3 N noise
+    puts a 3-sample median (6 ms) under the 0.4 N release threshold on some steps — a demonstrator that starts
+    inserting off the mouth; v2's 50 ms median stays above it."""
+    cfg = load_sim_config("v2")
+    env = InsertionEnv("te_mini_umnl_6", cfg)
+    obs, info = env.reset(seed=500_001)  # the socket 2.3 mm off the start: the tip comes down on the face
+    pressing = make_scripted_driver(env, "v2,align_gain=0,force_guidance_m_per_n=0,press_force_n=0.8,"
+                                         "release_force_n=-1000")
+    windows = {"v1": ScriptedDemonstrator(cfg.controller, DemonstratorConfig()),
+               "v2": make_scripted_driver(env, "v2")}
+    pressing.reset(obs, info)
+    fz = {name: [] for name in windows}
+    for _ in range(160):
+        step = pressing.act(obs, info)
+        obs, _, terminated, truncated, info = env.step(step.action)
+        assert not (terminated or truncated)
+        if step.phase == "alignment":
+            for name, demonstrator in windows.items():
+                fz[name].append(demonstrator._filtered_fz(obs, info))
+    env.close()
+    settled = {name: np.array(values[10:]) for name, values in fz.items()}
+    assert len(settled["v2"]) >= 80 and abs(np.median(settled["v2"]) - 0.8) < 0.15
+    release = DemonstratorConfig().release_force_n
+    assert (settled["v1"] < release).sum() >= 2 and settled["v2"].min() > release
