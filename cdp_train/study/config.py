@@ -12,6 +12,7 @@ from pathlib import Path
 from typing import Any
 
 from cdp_data.drivers import DriverSpec
+from cdp_data.segment import SegmentConfig
 from cdp_sim.config import DEMONSTRATOR_TABLE, SimConfig, read_settings_file
 from cdp_sim.connectors import load_connector
 from cdp_sim.demonstrator import DemonstratorConfig
@@ -222,6 +223,16 @@ class StudyConfig:
         return (([self.sim_profile] if self.sim_profile is not None else [])
                 + (["align_actual_tip=true"] if self.demo_align_actual_tip else [])
                 + ([f"upright_in_socket_m={self.demo_upright_in_socket_m}"] if self.demo_upright_in_socket_m else []))
+
+    @property
+    def demo_segmentation(self) -> SegmentConfig:
+        """The force thresholds and filter the demonstrator switched phases on, to segment its demos with: the
+        paper's segmentation of what the demonstrator did (v1's defaults where the study has no profile)."""
+        tables = read_settings_file(self.sim_profile)[1] if self.sim_profile is not None else {}
+        demo = dataclass_from_dict(DemonstratorConfig, tables.get(DEMONSTRATOR_TABLE, {}), str(self.sim_profile),
+                                   prefix=f"{DEMONSTRATOR_TABLE}.")
+        return SegmentConfig(contact_force_n=demo.contact_force_n, release_force_n=demo.release_force_n,
+                             filter_window_s=demo.force_filter_window_s)
 
     @property
     def demonstrator(self) -> str:

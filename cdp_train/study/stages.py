@@ -195,10 +195,12 @@ class Study:
                              self.cfg.demonstrator)
 
     def _segment(self, files: list[Path], dataset: Path) -> dict:
+        from cdp_data.robot import RobotSettings
         from cdp_data.segment_cli import segment_into
         from cdp_data.shards import TACTILE, WRIST, ShardWriter
 
-        summary = segment_into(ShardWriter(dataset, POLICY_RATE_HZ, [WRIST, *TACTILE]), files, check=True)
+        summary = segment_into(ShardWriter(dataset, POLICY_RATE_HZ, [WRIST, *TACTILE]), files,
+                               RobotSettings(segmentation=self.cfg.demo_segmentation), check=True)
         agree = sum(c.agrees for c in summary.checks)
         return {"episodes": summary.added + summary.already, "skipped": summary.skipped,
                 "boundary_agreement": f"{agree}/{len(summary.checks)}"}

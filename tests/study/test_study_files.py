@@ -4,6 +4,7 @@ from pathlib import Path
 import pytest
 from click.testing import CliRunner
 
+from cdp_data.segment import SegmentConfig
 from cdp_sim.config import SimConfig, load_sim_config
 from cdp_sim.connectors import shipped_connector_names
 from cdp_sim.demonstrator import DemonstratorConfig
@@ -68,6 +69,8 @@ def test_a_study_on_a_simulator_profile_takes_its_simulator_and_demonstrator_wit
     assert cfg.eval_seed in DEVELOPMENT and cfg.eval_seed + cfg.eval_episodes - 1 in DEVELOPMENT
     assert (cfg.action_steps, cfg.compared_action_steps) == (8, 1)  # re-planning: the paper's 8 against 1
     assert (load_study("quick").action_steps, load_study("quick").compared_action_steps) == (1, 8)
+    # Its demos are segmented on the thresholds and filter v2's demonstrator switches on; without a profile, v1's.
+    assert (cfg.demo_segmentation.filter_window_s, load_study("quick").demo_segmentation) == (0.05, SegmentConfig())
     assert cfg.study_stages == ("demos", "dataset", "train", "eval", "replanning", "results")
     assert load_study("quick").study_stages == STAGES
 
