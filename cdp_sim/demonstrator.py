@@ -183,16 +183,19 @@ class ScriptedDemonstrator:
         return DemonstratorStep(np.clip(action, -self.max_increment_m, self.max_increment_m), self.phase)
 
 
+def profile_demonstrator(profile: str) -> DemonstratorConfig:
+    """The demonstrator's settings of a settings profile or file (its ``[scripted]`` table)."""
+    path, tables = read_settings_file(profile)
+    return dataclass_from_dict(DemonstratorConfig, tables.get(DEMONSTRATOR_TABLE, {}), str(path),
+                               prefix=f"{DEMONSTRATOR_TABLE}.")
+
+
 def make_scripted_driver(env, argument: str | None) -> ScriptedDemonstrator:
     """Driver factory registered as ``scripted`` (see ``cdp_data.drivers``). The argument, if any, is a
     settings profile or file whose ``[scripted]`` table gives the settings (``scripted:v2``), then overrides of
     ``DemonstratorConfig`` fields with JSON values: ``scripted:v2,perturbation_std_m=0.0003,align_actual_tip=true``."""
     items = list(filter(None, (argument or "").split(",")))
-    settings = {}
-    if items and "=" not in items[0]:
-        path, tables = read_settings_file(items.pop(0))
-        settings = dataclass_to_dict(dataclass_from_dict(DemonstratorConfig, tables.get(DEMONSTRATOR_TABLE, {}),
-                                                         str(path), prefix=f"{DEMONSTRATOR_TABLE}."))
+    settings = dataclass_to_dict(profile_demonstrator(items.pop(0))) if items and "=" not in items[0] else {}
     for item in items:
         name, sep, value = item.partition("=")
         if not sep:

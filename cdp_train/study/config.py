@@ -15,7 +15,7 @@ from cdp_data.drivers import DriverSpec
 from cdp_data.segment import SegmentConfig
 from cdp_sim.config import DEMONSTRATOR_TABLE, SimConfig, read_settings_file
 from cdp_sim.connectors import load_connector
-from cdp_sim.demonstrator import DemonstratorConfig
+from cdp_sim.demonstrator import DemonstratorConfig, profile_demonstrator
 from cdp_sim.errors import ConfigError
 from cdp_sim.tomlconfig import dataclass_from_dict, read_toml
 from cdp_train.configuration import PRESETS, PolicyConfig
@@ -228,9 +228,7 @@ class StudyConfig:
     def demo_segmentation(self) -> SegmentConfig:
         """The force thresholds and filter the demonstrator switched phases on, to segment its demos with: the
         paper's segmentation of what the demonstrator did (v1's defaults where the study has no profile)."""
-        tables = read_settings_file(self.sim_profile)[1] if self.sim_profile is not None else {}
-        demo = dataclass_from_dict(DemonstratorConfig, tables.get(DEMONSTRATOR_TABLE, {}), str(self.sim_profile),
-                                   prefix=f"{DEMONSTRATOR_TABLE}.")
+        demo = profile_demonstrator(self.sim_profile) if self.sim_profile is not None else DemonstratorConfig()
         return SegmentConfig(contact_force_n=demo.contact_force_n, release_force_n=demo.release_force_n,
                              filter_window_s=demo.force_filter_window_s)
 
