@@ -26,6 +26,8 @@ from cdp_train.study.protocol import for_training_seed
 # First touch: a 50 ms mean of Fz above 0.3 N, ~4 x that mean's noise (the F/T's 0.3 N, low-passed at 100 Hz).
 TOUCH_MEAN_WINDOW_S = 0.05
 TOUCH_FORCE_N = 0.3
+# Tip in: the plug's tip this far below the socket face, past the mouth's chamfer edge.
+TIP_IN_MM = 0.5
 
 
 @dataclass(frozen=True)
@@ -59,12 +61,15 @@ class EvaluationRuns:
         # Each episode's way down (the simulator's, which record the socket's offset): ApproachPath, None where the
         # plug never touched.
         self.approaches: dict[str, list[ApproachPath | None]] = {}
+        # What the hand did once the tip was in the mouth, for successes and failures (the simulator's episodes
+        # whose tip went in).
+        self.tip_ins: dict[str, dict[bool, list[TipIn]]] = {}
         self.runs: dict[str, dict[int, str]] = {}  # evaluation -> training seed -> run (protocol.for_training_seed)
 
     def load(self, evaluation: str, training_seed: int, run_dir: Path) -> None:
         run = for_training_seed(evaluation, training_seed)
         records, failures, shifts, penetrations = [], defaultdict(list), {True: [], False: []}, defaultdict(list)
-        approaches = []
+        approaches, tip_ins = [], {True: [], False: []}
         for facts in self.pool.map(functools.partial(_read_run_episode, label=run), sorted(run_dir.glob("*.mcap")),
                                    chunksize=8):
             record = facts.record
@@ -77,8 +82,11 @@ class EvaluationRuns:
                 shifts[bool(record.metrics.success)].append(facts.shift)
             if facts.socket_known:
                 approaches.append(facts.approach)
+            if facts.tip_in is not None:
+                tip_ins[bool(record.metrics.success)].append(facts.tip_in)
         self.records[run] = records
         self.approaches[run] = approaches
+        self.tip_ins[run] = tip_ins
         self.failures[run] = dict(failures)
         self.in_hand_shifts[run] = shifts
         self.penetrations[run] = dict(penetrations)
@@ -158,6 +166,7 @@ class _EpisodeFacts:
     penetration: tuple[float, float] | None  # deepest contacts: overall, into the walls
     socket_known: bool  # the episode records the socket's offset (the simulator's do)
     approach: ApproachPath | None
+    tip_in: TipIn | None
 
 
 def _read_run_episode(path: Path, label: str) -> _EpisodeFacts:
@@ -170,7 +179,8 @@ def _read_run_episode(path: Path, label: str) -> _EpisodeFacts:
     failed = not m.success
     return _EpisodeFacts(record, (m.connector, m.termination_reason, _last_phase(episode)) if failed else None,
                          final_depth_mm(episode) if failed else None, in_hand_shift_mm(episode), penetration,
-                         "socket_offset_m" in meta.get("randomization", {}), approach_path(episode))
+                         "socket_offset_m" in meta.get("randomization", {}), approach_path(episode),
+                         tip_in(episode))
 
 
 def approach_path(episode) -> ApproachPath | None:
@@ -193,6 +203,37 @@ def approach_path(episode) -> ApproachPath | None:
     hand, socket = tcp.values[:, :2], np.asarray(offset[:2], dtype=float)
     return ApproachPath(*(1000.0 * float(np.linalg.norm(v)) for v in
                           (hand[0] - socket, hand[contact] - socket, hand[contact] - hand[0])))
+
+
+@dataclass(frozen=True)
+class TipIn:
+    """What the hand did once the plug's tip was in the socket's mouth (TIP_IN_MM below the face): its distance
+    from the socket's axis then and at the episode's end, in mm, and the largest lateral force after it, in N (a
+    step's median over the 50 ms before it). A hand walking off the axis while the walls hold the tip builds the
+    lateral force that the grasp, not the socket, gives way to."""
+
+    hand_at_tip_in_mm: float
+    hand_at_end_mm: float
+    peak_lateral_force_n: float
+
+
+def tip_in(episode) -> TipIn | None:
+    """None where the tip never went in, or for an episode without the simulator's tip in the gripper and the
+    socket's offset (a robot's)."""
+    offset = episode.metadata.get("randomization", {}).get("socket_offset_m")
+    if offset is None or not all(k in episode.series for k in ("plug_in_hand", "tcp_pose", "wrench")):
+        return None
+    steps = episode.synchronized(POLICY_RATE_HZ)
+    tcp = steps.values("tcp_pose")
+    depth_mm = -(tcp[:, 2] + steps.values("plug_in_hand")[:, 2]) * 1000.0
+    inside = np.flatnonzero(depth_mm > TIP_IN_MM)
+    if inside.size == 0:
+        return None
+    first = int(inside[0])
+    off_axis_mm = 1000.0 * np.linalg.norm(tcp[:, :2] - np.asarray(offset[:2], dtype=float), axis=1)
+    lateral_n = [float(np.linalg.norm(np.median(window[:, :2], axis=0))) if len(window) else 0.0
+                 for window in (steps.window("wrench", k, TOUCH_MEAN_WINDOW_S) for k in range(first, len(steps)))]
+    return TipIn(float(off_axis_mm[first]), float(off_axis_mm[-1]), max(lateral_n))
 
 
 def in_hand_shift_mm(episode) -> float | None:

@@ -13,7 +13,7 @@ from cdp_data.mcap_reader import Episode, Series, read_episode
 from cdp_sim.config import load_sim_config
 from cdp_train.study.config import load_study
 from cdp_train.study.protocol import IN_DOMAIN, STAGES
-from cdp_train.study.runs import approach_path, final_depth_mm
+from cdp_train.study.runs import approach_path, final_depth_mm, tip_in
 from cdp_train.study.stages import Study
 from tests.train.test_training import TINY
 
@@ -209,7 +209,7 @@ def test_a_study_of_one_connector_and_some_stages_writes_the_tables_of_what_it_r
     assert "zero_shot" not in summary and "finetune" not in summary
     assert sorted(p.name for p in (tmp_path / "results").glob("*.csv")) == [
         "approach.csv", "failures.csv", "in_hand_shift.csv", "penetration.csv", "replanning.csv",
-        "table1_ablation.csv", "table2_overall.csv"]
+        "table1_ablation.csv", "table2_overall.csv", "tip_in.csv"]
     shifts = (tmp_path / "results" / "in_hand_shift.csv").read_text().splitlines()
     assert shifts[1].startswith("eval/vision,") and len(shifts) == 1 + 6  # three policies, evaluated and re-planned
     approach = (tmp_path / "results" / "approach.csv").read_text().splitlines()
@@ -255,3 +255,29 @@ def test_a_plug_pushed_up_the_fingers_on_the_socket_face_is_not_counted_as_inser
     assert abs(final_depth_mm(pushed_up)) < 1e-9
     robot = Episode(Path("robot.mcap"), metadata, series={"tcp_pose": tcp})
     assert abs(final_depth_mm(robot) - 6.0) < 1e-9
+
+
+def test_a_hand_walking_off_the_axis_with_the_tip_held_in_the_mouth_is_measured_from_the_step_the_tip_went_in():
+    """Ten policy steps: the tip goes 0.5 mm past the face at step 4 with the hand 0.2 mm off the socket's axis; the
+    hand then walks 3 mm sideways and the lateral force (500 Hz, 0.3 N noise) climbs to 14 N at the end."""
+    rng = np.random.default_rng(0)
+    steps = np.arange(10) * 100_000_000
+    socket = np.array([0.001, -0.002, 0.0])
+    walk_m = np.clip(np.arange(10) - 4, 0, None) * 0.0005
+    tcp = np.stack([socket[0] + 0.0002 + walk_m, np.full(10, socket[1]), 0.020 - 0.001 * np.arange(10)], axis=1)
+    # The tip 16.6 mm below the TCP: 0.6 mm below the face (z = 0) from step 4 (TCP 16 mm up) on.
+    tip_in_hand = np.tile([0.0, 0.0, -0.0166], (10, 1))
+    wrench_stamps = np.arange(0, steps[-1] + 1, 2_000_000)
+    force_x = np.interp(wrench_stamps, steps, np.clip(np.arange(10) - 4, 0, None) * 2.8)
+    wrench = np.zeros((len(wrench_stamps), 6))
+    wrench[:, 0] = force_x + rng.normal(0.0, 0.3, len(wrench_stamps))
+    wrench[:, 1] = rng.normal(0.0, 0.3, len(wrench_stamps))
+    metadata = {"connector": "te_mini_umnl_6", "randomization": {"socket_offset_m": socket.tolist()}}
+    series = {"tcp_pose": Series(steps, tcp), "plug_in_hand": Series(steps, tip_in_hand),
+              "wrench": Series(wrench_stamps, wrench)}
+    walked = tip_in(Episode(Path("walked.mcap"), metadata, series=series))
+    assert abs(walked.hand_at_tip_in_mm - 0.2) < 1e-6 and abs(walked.hand_at_end_mm - 2.7) < 1e-6
+    assert 12.5 < walked.peak_lateral_force_n < 14.0  # the 50 ms median before the last step, on the ramp to 14 N
+    series["plug_in_hand"] = Series(steps, np.tile([0.0, 0.0, -0.010], (10, 1)))  # the tip stays above the face
+    assert tip_in(Episode(Path("on_the_face.mcap"), metadata, series=series)) is None
+    assert tip_in(Episode(Path("robot.mcap"), {"connector": "te_mini_umnl_6"}, series=series)) is None
