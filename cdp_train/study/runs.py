@@ -207,11 +207,17 @@ def approach_path(episode) -> ApproachPath | None:
 
 @dataclass(frozen=True)
 class TipIn:
-    """What the hand did once the plug's tip was in the socket's mouth (TIP_IN_MM below the face): its distance
-    from the socket's axis then and at the episode's end, in mm, and the largest lateral force after it, in N (a
-    step's median over the 50 ms before it). A hand walking off the axis while the walls hold the tip builds the
-    lateral force that the grasp, not the socket, gives way to."""
+    """How the plug's tip reached the socket's mouth (TIP_IN_MM below the face) and what the hand did after. On the
+    face, from first touch to tip-in: the median Fz pressed and how far the tip had moved in the gripper (a plug
+    dragged across the face rolls and shifts in hand). At tip-in: the tip's distance from the socket's axis (past
+    the mouth's chamfer, the tip is in the bore; on the chamfer it is caught on its slope). After it: the hand's
+    distance from the axis, then and at the end, in mm, and the largest lateral force, in N. Forces are a step's
+    median over the 50 ms before it. A hand walking off the axis while the walls hold the tip builds the lateral
+    force that the grasp, not the socket, gives way to."""
 
+    face_force_n: float
+    tip_shift_in_hand_mm: float
+    tip_off_axis_mm: float
     hand_at_tip_in_mm: float
     hand_at_end_mm: float
     peak_lateral_force_n: float
@@ -224,16 +230,23 @@ def tip_in(episode) -> TipIn | None:
     if offset is None or not all(k in episode.series for k in ("plug_in_hand", "tcp_pose", "wrench")):
         return None
     steps = episode.synchronized(POLICY_RATE_HZ)
-    tcp = steps.values("tcp_pose")
-    depth_mm = -(tcp[:, 2] + steps.values("plug_in_hand")[:, 2]) * 1000.0
+    tcp, tip_in_hand = steps.values("tcp_pose"), steps.values("plug_in_hand")
+    depth_mm = -(tcp[:, 2] + tip_in_hand[:, 2]) * 1000.0
     inside = np.flatnonzero(depth_mm > TIP_IN_MM)
     if inside.size == 0:
         return None
     first = int(inside[0])
-    off_axis_mm = 1000.0 * np.linalg.norm(tcp[:, :2] - np.asarray(offset[:2], dtype=float), axis=1)
-    lateral_n = [float(np.linalg.norm(np.median(window[:, :2], axis=0))) if len(window) else 0.0
-                 for window in (steps.window("wrench", k, TOUCH_MEAN_WINDOW_S) for k in range(first, len(steps)))]
-    return TipIn(float(off_axis_mm[first]), float(off_axis_mm[-1]), max(lateral_n))
+    socket = np.asarray(offset[:2], dtype=float)
+    off_axis_mm = 1000.0 * np.linalg.norm(tcp[:, :2] - socket, axis=1)
+    force = np.array([np.median(window[:, :3], axis=0) if len(window) else np.zeros(3)
+                      for window in (steps.window("wrench", k, TOUCH_MEAN_WINDOW_S) for k in range(len(steps)))])
+    touch = int(np.argmax(force[: first + 1, 2] > TOUCH_FORCE_N)) if (force[: first + 1, 2] > TOUCH_FORCE_N).any() \
+        else first
+    return TipIn(face_force_n=float(np.median(force[touch: first + 1, 2])),
+                 tip_shift_in_hand_mm=1000.0 * float(np.linalg.norm(tip_in_hand[first, :2] - tip_in_hand[0, :2])),
+                 tip_off_axis_mm=1000.0 * float(np.linalg.norm(tcp[first, :2] + tip_in_hand[first, :2] - socket)),
+                 hand_at_tip_in_mm=float(off_axis_mm[first]), hand_at_end_mm=float(off_axis_mm[-1]),
+                 peak_lateral_force_n=float(np.linalg.norm(force[first:, :2], axis=1).max()))
 
 
 def in_hand_shift_mm(episode) -> float | None:

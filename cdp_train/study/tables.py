@@ -9,7 +9,7 @@ import multiprocessing
 import os
 from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import asdict, replace
+from dataclasses import asdict, fields, replace
 from pathlib import Path
 
 import numpy as np
@@ -43,9 +43,10 @@ from cdp_train.study.protocol import (
     for_training_seed,
     training_seed_root,
 )
-from cdp_train.study.runs import TIP_IN_MM, EvaluationRuns, PooledRate
+from cdp_train.study.runs import TIP_IN_MM, EvaluationRuns, PooledRate, TipIn
 
 ZEROED = {"force": "wrench", "tactile": "tactile change"}
+TIP_IN_FIELDS = [f.name for f in fields(TipIn)]
 IN_SOCKET_MM = 1.0  # a failed plug deeper than this jammed in the socket; shallower, it stalled on the face
 
 
@@ -245,18 +246,18 @@ def _tip_in_table(runs: EvaluationRuns) -> Table:
     def cell(values: list[float]) -> str:
         return f"{float(np.median(values)):.2f} ({float(np.percentile(values, 90)):.2f})"
 
-    rows = [[label, outcome, str(len(tips)), cell([t.hand_at_tip_in_mm for t in tips]),
-             cell([t.hand_at_end_mm for t in tips]), cell([t.peak_lateral_force_n for t in tips])]
+    rows = [[label, outcome, str(len(tips)), *(cell([getattr(t, name) for t in tips]) for name in TIP_IN_FIELDS)]
             for label, by_outcome in runs.tip_ins.items()
             for outcome, tips in (("success", by_outcome[True]), ("failure", by_outcome[False])) if tips]
-    return Table("Once the tip was in the socket's mouth: how far the hand walked off the axis, and the lateral "
-                 "force it built",
-                 ["run", "outcome", "episodes with the tip in", "hand off the axis at tip-in [mm]",
+    return Table("How the tip reached the socket's mouth, and what the hand did after",
+                 ["run", "outcome", "episodes with the tip in", "Fz on the face [N]", "tip moved in hand [mm]",
+                  "tip off the axis at tip-in [mm]", "hand off the axis at tip-in [mm]",
                   "hand off the axis at the end [mm]", "peak lateral force after tip-in [N]"], rows,
-                 f"Medians (90th percentiles). Tip in: the simulator's tip {TIP_IN_MM:g} mm below the face; the "
-                 "hand's distance from the socket's axis includes the grasp's own offset (a few tenths of a mm). "
-                 "A hand that walks off while the walls hold the tip loads the grasp sideways until it slips or "
-                 "the lateral-force guard stops the episode.")
+                 f"Medians (90th percentiles), sim truth. Tip in: the tip {TIP_IN_MM:g} mm below the face; on the "
+                 "face: from first touch to then. A tip off the axis by more than the clearance at tip-in is caught "
+                 "on the mouth's chamfer. The hand's distance from the axis includes the grasp's own offset (a few "
+                 "tenths of a mm). A hand that walks off while the walls hold the tip loads the grasp sideways "
+                 "until it slips or the lateral-force guard stops the episode.")
 
 
 def _penetration_table(runs: EvaluationRuns) -> Table:

@@ -258,8 +258,9 @@ def test_a_plug_pushed_up_the_fingers_on_the_socket_face_is_not_counted_as_inser
 
 
 def test_a_hand_walking_off_the_axis_with_the_tip_held_in_the_mouth_is_measured_from_the_step_the_tip_went_in():
-    """Ten policy steps: the tip goes 0.5 mm past the face at step 4 with the hand 0.2 mm off the socket's axis; the
-    hand then walks 3 mm sideways and the lateral force (500 Hz, 0.3 N noise) climbs to 14 N at the end."""
+    """Ten policy steps: the plug touches the face at step 3 pressing 1 N, its tip dragged 0.3 mm in the hand, and
+    goes 0.5 mm past the face at step 4 with the hand 0.2 mm off the socket's axis; the hand then walks 2.5 mm
+    sideways and the lateral force (500 Hz, 0.3 N noise) climbs to 14 N at the end."""
     rng = np.random.default_rng(0)
     steps = np.arange(10) * 100_000_000
     socket = np.array([0.001, -0.002, 0.0])
@@ -267,15 +268,19 @@ def test_a_hand_walking_off_the_axis_with_the_tip_held_in_the_mouth_is_measured_
     tcp = np.stack([socket[0] + 0.0002 + walk_m, np.full(10, socket[1]), 0.020 - 0.001 * np.arange(10)], axis=1)
     # The tip 16.6 mm below the TCP: 0.6 mm below the face (z = 0) from step 4 (TCP 16 mm up) on.
     tip_in_hand = np.tile([0.0, 0.0, -0.0166], (10, 1))
+    tip_in_hand[4:, 0] = 0.0003
     wrench_stamps = np.arange(0, steps[-1] + 1, 2_000_000)
     force_x = np.interp(wrench_stamps, steps, np.clip(np.arange(10) - 4, 0, None) * 2.8)
     wrench = np.zeros((len(wrench_stamps), 6))
     wrench[:, 0] = force_x + rng.normal(0.0, 0.3, len(wrench_stamps))
     wrench[:, 1] = rng.normal(0.0, 0.3, len(wrench_stamps))
+    wrench[:, 2] = np.where(wrench_stamps >= steps[2], 1.0, 0.0) + rng.normal(0.0, 0.3, len(wrench_stamps))
     metadata = {"connector": "te_mini_umnl_6", "randomization": {"socket_offset_m": socket.tolist()}}
     series = {"tcp_pose": Series(steps, tcp), "plug_in_hand": Series(steps, tip_in_hand),
               "wrench": Series(wrench_stamps, wrench)}
     walked = tip_in(Episode(Path("walked.mcap"), metadata, series=series))
+    assert abs(walked.face_force_n - 1.0) < 0.2 and abs(walked.tip_shift_in_hand_mm - 0.3) < 1e-6
+    assert abs(walked.tip_off_axis_mm - 0.5) < 1e-6  # the hand's 0.2 mm and the tip's 0.3 mm in the hand
     assert abs(walked.hand_at_tip_in_mm - 0.2) < 1e-6 and abs(walked.hand_at_end_mm - 2.7) < 1e-6
     assert 12.5 < walked.peak_lateral_force_n < 14.0  # the 50 ms median before the last step, on the ramp to 14 N
     series["plug_in_hand"] = Series(steps, np.tile([0.0, 0.0, -0.010], (10, 1)))  # the tip stays above the face
