@@ -26,7 +26,7 @@ from cdp_train.study.protocol import for_training_seed
 # First touch: a 50 ms mean of Fz above 0.3 N, ~4 x that mean's noise (the F/T's 0.3 N, low-passed at 100 Hz).
 TOUCH_MEAN_WINDOW_S = 0.05
 TOUCH_FORCE_N = 0.3
-# Tip in: the plug's tip this far below the socket face, past the mouth's chamfer edge.
+# Tip in: the plug's tip this far below the socket face, in the mouth (on its chamfer or past it).
 TIP_IN_MM = 0.5
 
 
@@ -61,8 +61,8 @@ class EvaluationRuns:
         # Each episode's way down (the simulator's, which record the socket's offset): ApproachPath, None where the
         # plug never touched.
         self.approaches: dict[str, list[ApproachPath | None]] = {}
-        # What the hand did once the tip was in the mouth, for successes and failures (the simulator's episodes
-        # whose tip went in).
+        # How the tip reached the mouth and what the hand did after, for successes and failures (the simulator's
+        # episodes whose tip went in).
         self.tip_ins: dict[str, dict[bool, list[TipIn]]] = {}
         self.runs: dict[str, dict[int, str]] = {}  # evaluation -> training seed -> run (protocol.for_training_seed)
 
@@ -240,8 +240,8 @@ def tip_in(episode) -> TipIn | None:
     off_axis_mm = 1000.0 * np.linalg.norm(tcp[:, :2] - socket, axis=1)
     force = np.array([np.median(window[:, :3], axis=0) if len(window) else np.zeros(3)
                       for window in (steps.window("wrench", k, TOUCH_MEAN_WINDOW_S) for k in range(len(steps)))])
-    touch = int(np.argmax(force[: first + 1, 2] > TOUCH_FORCE_N)) if (force[: first + 1, 2] > TOUCH_FORCE_N).any() \
-        else first
+    pressed = np.flatnonzero(force[: first + 1, 2] > TOUCH_FORCE_N)
+    touch = int(pressed[0]) if pressed.size else first
     return TipIn(face_force_n=float(np.median(force[touch: first + 1, 2])),
                  tip_shift_in_hand_mm=1000.0 * float(np.linalg.norm(tip_in_hand[first, :2] - tip_in_hand[0, :2])),
                  tip_off_axis_mm=1000.0 * float(np.linalg.norm(tcp[first, :2] + tip_in_hand[first, :2] - socket)),

@@ -208,13 +208,13 @@ def _failure_table(runs: EvaluationRuns) -> Table:
                  "gripper; a robot's episode: the TCP height); ~0 on the socket face.")
 
 
-def _in_hand_shift_table(runs: EvaluationRuns) -> Table:
-    def cell(shifts: list[float]) -> str:
-        if not shifts:
-            return ""
-        return f"{float(np.median(shifts)):.2f} ({float(np.percentile(shifts, 90)):.2f})"
+def _median_p90(values: list[float]) -> str:
+    return f"{float(np.median(values)):.2f} ({float(np.percentile(values, 90)):.2f})" if values else ""
 
-    rows = [[label, str(len(shifts[True])), cell(shifts[True]), str(len(shifts[False])), cell(shifts[False])]
+
+def _in_hand_shift_table(runs: EvaluationRuns) -> Table:
+    rows = [[label, str(len(shifts[True])), _median_p90(shifts[True]), str(len(shifts[False])),
+             _median_p90(shifts[False])]
             for label, shifts in runs.in_hand_shifts.items() if shifts[True] or shifts[False]]
     return Table("How far the plug moved in the hand by the episode's end (sim truth): successes against failures",
                  ["run", "successes", "median (90th percentile) shift [mm]", "failures",
@@ -224,15 +224,12 @@ def _in_hand_shift_table(runs: EvaluationRuns) -> Table:
 
 
 def _approach_table(runs: EvaluationRuns) -> Table:
-    def cell(values: list[float]) -> str:
-        return f"{float(np.median(values)):.2f} ({float(np.percentile(values, 90)):.2f})" if values else ""
-
     rows = []
     for label, paths in runs.approaches.items():
         touched = [path for path in paths if path is not None]
         if paths:
-            rows.append([label, str(len(paths)), str(len(touched)), cell([p.start_mm for p in touched]),
-                         cell([p.travel_mm for p in touched]), cell([p.contact_mm for p in touched])])
+            rows.append([label, str(len(paths)), str(len(touched)), _median_p90([p.start_mm for p in touched]),
+                         _median_p90([p.travel_mm for p in touched]), _median_p90([p.contact_mm for p in touched])])
     return Table("The way down: how far off the socket each episode's hand started and touched down, and how far it "
                  "moved sideways in the air",
                  ["run", "episodes", "touched the socket", "off the socket at the start [mm]",
@@ -243,10 +240,7 @@ def _approach_table(runs: EvaluationRuns) -> Table:
 
 
 def _tip_in_table(runs: EvaluationRuns) -> Table:
-    def cell(values: list[float]) -> str:
-        return f"{float(np.median(values)):.2f} ({float(np.percentile(values, 90)):.2f})"
-
-    rows = [[label, outcome, str(len(tips)), *(cell([getattr(t, name) for t in tips]) for name in TIP_IN_FIELDS)]
+    rows = [[label, outcome, str(len(tips)), *(_median_p90([getattr(t, name) for t in tips]) for name in TIP_IN_FIELDS)]
             for label, by_outcome in runs.tip_ins.items()
             for outcome, tips in (("success", by_outcome[True]), ("failure", by_outcome[False])) if tips]
     return Table("How the tip reached the socket's mouth, and what the hand did after",
