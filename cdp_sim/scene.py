@@ -275,7 +275,10 @@ def _slip_joints(cfg: SimConfig) -> str:
     slip, travel = cfg.physics.grasp_slip_force_n, cfg.physics.grasp_slip_travel_m
     if not np.isfinite(slip):
         return ""
-    stop = f'limited="true" range="{-travel:.6g} {travel:.6g}" ' if np.isfinite(travel) else ""
+    # The stop as stiff as the contacts: on MuJoCo's default limit time constant (20 ms) a policy pressing 24 N
+    # drove the slip to 8 mm against a 3 mm stop.
+    stop = (f'limited="true" range="{-travel:.6g} {travel:.6g}" '
+            f'solreflimit="{cfg.physics.solref_timeconst_s:.6g} 1" ' if np.isfinite(travel) else "")
     return "".join(f'<joint name="plug_slip_{axis}" type="slide" axis="{vec}" frictionloss="{slip:.6g}" '
                    f'armature="{SHEAR_ARMATURE_KG}" {stop}'
                    f'solreffriction="{SLIP_SOLREF}" solimpfriction="{SLIP_SOLIMP}"/>' for axis, vec in PAD_AXES)

@@ -308,7 +308,8 @@ def test_the_slip_stops_after_its_travel_so_pressing_on_raises_the_force_to_the_
     slid, slid_fz, _ = press(float("inf"))
     stopped, stopped_fz, reason = press(0.003)
     assert slid > 20 and slid_fz < 10  # no stop: the housing slides on through the hand at the slip force
-    assert stopped < slid / 2 and reason == "force_limit" and stopped_fz > 20  # against the stop the force rises
+    assert reason == "force_limit" and stopped_fz > 20  # against the stop the force rises
+    assert stopped < 4.0  # 3 mm of slip, the gels' shear and roll: the stop holds at the force limit (soft: 9 mm)
     with pytest.raises(ValueError, match="grasp_slip_travel_m"):
         PhysicsConfig(grasp_slip_travel_m=0.0)
 
