@@ -275,8 +275,8 @@ def _slip_joints(cfg: SimConfig) -> str:
     slip, travel = cfg.physics.grasp_slip_force_n, cfg.physics.grasp_slip_travel_m
     if not np.isfinite(slip):
         return ""
-    # The stop as stiff as the contacts: on MuJoCo's default limit time constant (20 ms) a policy pressing 24 N
-    # drove the slip to 8 mm against a 3 mm stop.
+    # The stop as stiff as the contacts: on MuJoCo's default limit time constant (20 ms) a 24 N press runs the
+    # slip ~5 mm past it.
     stop = (f'limited="true" range="{-travel:.6g} {travel:.6g}" '
             f'solreflimit="{cfg.physics.solref_timeconst_s:.6g} 1" ' if np.isfinite(travel) else "")
     return "".join(f'<joint name="plug_slip_{axis}" type="slide" axis="{vec}" frictionloss="{slip:.6g}" '
